@@ -1,0 +1,265 @@
+"""Typed configuration: one pydantic model per stage, composed into `ReconstructionConfig`.
+
+A preset is a named set of overrides on one base (`ReconstructionConfig()`); any value can then be
+overridden from a file (YAML or JSON, nested like the model) or from `key.path=value` strings
+(the CLI's `--set`). Unknown keys and invalid values raise `ConfigError` naming the key and what
+is allowed. Stages get a config model here when they land; `docs/architecture.md` lists them.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from pipeline.errors import ConfigError
+
+
+class StrictModel(BaseModel):
+    """Base of every config: unknown keys are errors, instances are immutable."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class IngestConfig(StrictModel):
+    """Validating and normalising the uploaded photos."""
+
+    min_images: int = Field(3, ge=2, description="fewer photos than this is an error")
+    max_image_size: int = Field(
+        1600, ge=64, description="longest side in pixels; larger photos are downscaled"
+    )
+
+
+class PosesConfig(StrictModel):
+    """Structure from motion with pycolmap."""
+
+    matcher: Literal["auto", "exhaustive", "sequential", "spatial"] = Field(
+        "auto", description="'auto': exhaustive up to exhaustive_max_images, else sequential"
+    )
+    exhaustive_max_images: int = Field(150, ge=2)
+    camera_mode: Literal["auto", "single", "per_image"] = Field(
+        "auto", description="'auto': one shared camera if all photos match in size and EXIF"
+    )
+    sequential_overlap: int = Field(10, ge=1, description="neighbours matched by 'sequential'")
+    max_num_features: int = Field(8192, ge=256, description="SIFT features per image")
+    min_registered_fraction: float = Field(
+        0.5, gt=0.0, le=1.0, description="fewer registered photos than this is an error"
+    )
+    num_threads: int = Field(-1, ge=-1, description="-1: all the CPUs the stage is given")
+
+
+class DataConfig(StrictModel):
+    """Turning posed photos into a training dataset."""
+
+    holdout_every: int = Field(8, ge=0, description="every Nth image is held out; 0: none")
+    downscale: float = Field(1.0, ge=1.0, description="divide the image size by this")
+    background: Literal["white", "black"] = Field(
+        "white", description="colour RGBA images are composited on"
+    )
+
+
+class HashGridConfig(StrictModel):
+    """An Instant-NGP hash grid: L levels of 2^T entries of F features, N_min..N_max."""
+
+    levels: int = Field(16, ge=1, le=32)
+    log2_table_size: int = Field(19, ge=8, le=24)
+    features: int = Field(2, ge=1, le=8)
+    min_resolution: int = Field(16, ge=2)
+    max_resolution: int = Field(2048, ge=2)
+
+
+class FieldConfig(StrictModel):
+    """BakedSDF's SDF field and its training (methods.md, "BakedSDF 1. Field")."""
+
+    steps: int = Field(25_000, ge=1, description="optimiser steps")
+    batch_rays: int = Field(4096, ge=8, description="rays per step, over all devices")
+    lr_init: float = Field(1e-2, gt=0)
+    lr_final: float = Field(1e-4, gt=0)
+    warmup_steps: int = Field(500, ge=0)
+    grad_clip: float = Field(1.0, gt=0, description="global gradient-norm clip")
+    grid: HashGridConfig = HashGridConfig()
+    proposal_grid: HashGridConfig = HashGridConfig(
+        levels=8, log2_table_size=16, features=2, min_resolution=16, max_resolution=256
+    )
+    hidden: int = Field(64, ge=8, description="width of the SDF MLP")
+    depth: int = Field(2, ge=1, description="hidden layers of the SDF MLP")
+    bottleneck: int = Field(15, ge=1, description="geometry feature fed to the colour MLPs")
+    proposal_samples: tuple[int, ...] = Field(
+        (64, 32), min_length=1, description="bins per proposal level"
+    )
+    final_samples: int = Field(32, ge=2)
+    beta_0: float = Field(0.1, gt=0)
+    beta_1: tuple[float, ...] = Field(
+        (0.015, 0.003, 0.001),
+        min_length=2,
+        description="final beta per proposal level, then the field",
+    )
+    eikonal_weight: float = Field(0.1, ge=0)
+    eikonal_points: int = Field(
+        1024, ge=0, description="random points per step for the eikonal loss"
+    )
+    interlevel_weight: float = Field(1.0, ge=0)
+    near: float = Field(0.05, gt=0, description="ray start, normalised units")
+    far: float = Field(1000.0, gt=0, description="ray end, normalised units")
+    checkpoint_every: int = Field(2000, ge=1)
+    log_every: int = Field(100, ge=1)
+    render_chunk: int = Field(4096, ge=64, description="rays per chunk when rendering images")
+
+    @model_validator(mode="after")
+    def _levels_agree(self) -> FieldConfig:
+        if len(self.beta_1) != len(self.proposal_samples) + 1:
+            raise ValueError(
+                f"beta_1 needs one value per proposal level plus one for the field: "
+                f"{len(self.proposal_samples) + 1}, got {len(self.beta_1)}"
+            )
+        if self.near >= self.far:
+            raise ValueError(f"near ({self.near}) must be less than far ({self.far})")
+        return self
+
+
+class ReconstructionConfig(StrictModel):
+    """Everything a reconstruction job needs; `preset` records which preset it came from."""
+
+    method: Literal["bakedsdf", "bog"] = "bakedsdf"
+    preset: str = "standard"
+    seed: int = 0
+    ingest: IngestConfig = IngestConfig()
+    poses: PosesConfig = PosesConfig()
+    data: DataConfig = DataConfig()
+    field: FieldConfig = FieldConfig()
+
+
+# Each preset is a set of overrides on the base config (design.md, "Presets").
+PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": {
+        "ingest": {"max_image_size": 320},
+        "poses": {"max_num_features": 2048},
+        "data": {"downscale": 2.0},
+    },
+    "preview": {
+        "ingest": {"max_image_size": 800},
+        "poses": {"max_num_features": 4096},
+    },
+    "standard": {},
+    "paper": {
+        "ingest": {"max_image_size": 1920},
+        "poses": {"max_num_features": 16384},
+    },
+}
+
+
+def preset(name: str) -> ReconstructionConfig:
+    """The named preset's config."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}")
+    return apply_overrides(ReconstructionConfig(preset=name), PRESETS[name])
+
+
+def apply_overrides(
+    config: ReconstructionConfig, overrides: dict[str, Any]
+) -> ReconstructionConfig:
+    """A new config with nested `overrides` merged in, validated as a whole."""
+    _check_keys(ReconstructionConfig, overrides, prefix="")
+    merged = _deep_merge(config.model_dump(), overrides)
+    try:
+        return ReconstructionConfig.model_validate(merged)
+    except ValidationError as err:
+        raise ConfigError(_describe(err)) from None
+
+
+def parse_assignment(text: str) -> dict[str, Any]:
+    """`"poses.matcher=exhaustive"` to `{"poses": {"matcher": "exhaustive"}}`.
+
+    The value is read as a YAML scalar or list, so `2000`, `0.5`, `true` and `[1, 2]` get types.
+    """
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"override {text!r} must look like key.path=value")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError:
+        value = raw
+    nested: dict[str, Any] = {}
+    node = nested
+    parts = key.strip().split(".")
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+    node[parts[-1]] = value
+    return nested
+
+
+def load_file(path: Path) -> dict[str, Any]:
+    """Nested overrides from a YAML or JSON file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise ConfigError(f"cannot read config file {path}: {err.strerror}") from None
+    try:
+        data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+    except (json.JSONDecodeError, yaml.YAMLError) as err:
+        kind = path.suffix[1:] or "YAML"
+        raise ConfigError(f"config file {path} is not valid {kind}: {err}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path} must hold a mapping of keys to values")
+    return data
+
+
+def resolve(
+    preset_name: str = "standard",
+    *,
+    method: str | None = None,
+    file: Path | None = None,
+    assignments: list[str] = (),
+) -> ReconstructionConfig:
+    """Preset, then file, then `--set` assignments, then the method: later ones win.
+
+    A file may name its own `preset`; the explicit `preset_name` argument is used otherwise.
+    """
+    file_overrides = load_file(file) if file else {}
+    config = preset(file_overrides.pop("preset", preset_name))
+    config = apply_overrides(config, file_overrides)
+    for assignment in assignments:
+        config = apply_overrides(config, parse_assignment(assignment))
+    if method is not None:
+        config = apply_overrides(config, {"method": method})
+    return config
+
+
+def _check_keys(model: type[BaseModel], overrides: dict[str, Any], prefix: str) -> None:
+    for key, value in overrides.items():
+        fields = model.model_fields
+        if key not in fields:
+            where = prefix.rstrip(".") or "the config"
+            raise ConfigError(
+                f"unknown config key {prefix + key!r}; {where} has: {', '.join(fields)}"
+            )
+        annotation = fields[key].annotation
+        if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+            if not isinstance(value, dict):
+                raise ConfigError(
+                    f"config key {prefix + key!r} is a section; set one of its keys, e.g. "
+                    f"{prefix + key}.{next(iter(annotation.model_fields))}=..."
+                )
+            _check_keys(annotation, value, prefix=f"{prefix}{key}.")
+
+
+def _deep_merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    merged = dict(base)
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _deep_merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def _describe(err: ValidationError) -> str:
+    problems = []
+    for item in err.errors():
+        key = ".".join(str(part) for part in item["loc"])
+        problems.append(f"{key}: {item['msg']} (got {item.get('input')!r})")
+    return "invalid config: " + "; ".join(problems)

@@ -1,0 +1,58 @@
+"""`kiln`: the command line.
+
+Each subcommand lives in its own module with `add_parser(subparsers)` and `run(args) -> int`.
+A `KilnError` (bad input, bad config) prints its message and exits with status 2; anything else
+is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from pipeline.errors import KilnError
+from services.cli import config_cmd, demo, poses, sample
+from services.cli.console import error
+
+COMMANDS = (sample, poses, demo, config_cmd)
+
+DESCRIPTION = """\
+Kiln turns a set of photos into a real-time renderable 3D scene (BakedSDF or Binary Opacity
+Grids): camera poses with COLMAP, a neural field in JAX, a baked mesh with a spherical-Gaussian
+appearance model, exported as glTF.
+
+Built so far: the bundled sample scene (`kiln sample`) and the poses stage (`kiln poses`).
+`kiln demo` runs what exists on the sample and lists the stages still to come.
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="kiln",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for command in COMMANDS:
+        command.add_parser(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    try:
+        return args.run(args)
+    except KilnError as err:
+        error(str(err))
+        return 2
+    except KeyboardInterrupt:
+        error("interrupted")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
