@@ -17,6 +17,8 @@ from typing import Protocol
 import jax
 import numpy as np
 
+from pipeline.data_parallel import host_value
+
 
 class CheckpointSink(Protocol):
     """Where training saves checkpoints and finds the latest one."""
@@ -30,7 +32,7 @@ def to_bytes(state, step: int) -> bytes:
     """Serialise a pytree of arrays and its step."""
     leaves = jax.tree_util.tree_leaves(state)
     buffer = io.BytesIO()
-    arrays = {f"leaf_{i:05d}": np.asarray(leaf) for i, leaf in enumerate(leaves)}
+    arrays = {f"leaf_{i:05d}": host_value(leaf) for i, leaf in enumerate(leaves)}
     np.savez(buffer, step=np.int64(step), **arrays)
     return buffer.getvalue()
 

@@ -138,10 +138,33 @@ PRESETS: dict[str, dict[str, Any]] = {
         "ingest": {"max_image_size": 320},
         "poses": {"max_num_features": 2048},
         "data": {"downscale": 2.0},
+        "field": {
+            "steps": 300,
+            "batch_rays": 512,
+            "warmup_steps": 20,
+            "grid": {"levels": 4, "log2_table_size": 14, "features": 4, "max_resolution": 128},
+            "proposal_grid": {"levels": 4, "log2_table_size": 12, "max_resolution": 64},
+            "proposal_samples": (24,),
+            "final_samples": 12,
+            "beta_1": (0.01, 0.003),
+            "eikonal_points": 256,
+            "log_every": 50,
+        },
     },
     "preview": {
         "ingest": {"max_image_size": 800},
         "poses": {"max_num_features": 4096},
+        "data": {"downscale": 2.0},
+        "field": {
+            "steps": 2000,
+            "batch_rays": 1024,
+            "warmup_steps": 100,
+            "grid": {"levels": 8, "log2_table_size": 17, "features": 4, "max_resolution": 512},
+            "proposal_grid": {"levels": 6, "log2_table_size": 15, "max_resolution": 128},
+            "proposal_samples": (32,),
+            "final_samples": 16,
+            "beta_1": (0.005, 0.001),
+        },
     },
     "standard": {},
     "paper": {
@@ -215,18 +238,20 @@ def resolve(
     file: Path | None = None,
     assignments: list[str] = (),
 ) -> ReconstructionConfig:
-    """Preset, then file, then `--set` assignments, then the method: later ones win.
+    """Preset, then file, then `key.path=value` assignments, then the method: later ones win.
 
     A file may name its own `preset`; the explicit `preset_name` argument is used otherwise.
     """
     file_overrides = load_file(file) if file else {}
     config = preset(file_overrides.pop("preset", preset_name))
-    config = apply_overrides(config, file_overrides)
+    overrides = file_overrides
     for assignment in assignments:
-        config = apply_overrides(config, parse_assignment(assignment))
+        overrides = _deep_merge(overrides, parse_assignment(assignment))
     if method is not None:
-        config = apply_overrides(config, {"method": method})
-    return config
+        overrides = _deep_merge(overrides, {"method": method})
+    # Validated once, as a whole: keys that must agree (beta_1 and proposal_samples) can be
+    # changed together by separate assignments.
+    return apply_overrides(config, overrides)
 
 
 def _check_keys(model: type[BaseModel], overrides: dict[str, Any], prefix: str) -> None:
@@ -261,5 +286,7 @@ def _describe(err: ValidationError) -> str:
     problems = []
     for item in err.errors():
         key = ".".join(str(part) for part in item["loc"])
-        problems.append(f"{key}: {item['msg']} (got {item.get('input')!r})")
+        given = item.get("input")
+        shown = "" if isinstance(given, dict) else f" (got {given!r})"
+        problems.append(f"{key}: {item['msg']}{shown}")
     return "invalid config: " + "; ".join(problems)

@@ -22,17 +22,24 @@ def test_every_preset_validates_and_records_its_name():
         assert isinstance(config, ReconstructionConfig)
 
 
+def flatten(tree: dict, prefix: str = "") -> dict:
+    flat = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            flat.update(flatten(value, f"{prefix}{key}."))
+        else:
+            flat[prefix + key] = value
+    return flat
+
+
 def test_presets_differ_only_where_they_say():
-    base = ReconstructionConfig().model_dump()
+    base = flatten(ReconstructionConfig().model_dump())
     for name, overrides in PRESETS.items():
-        dumped = preset(name).model_dump()
-        for section, values in dumped.items():
-            if section == "preset":
-                continue
-            if isinstance(values, dict):
-                for key, value in values.items():
-                    expected = overrides.get(section, {}).get(key, base[section][key])
-                    assert value == expected, f"{name}: {section}.{key}"
+        expected = {**base, **flatten(overrides), "preset": name}
+        got = flatten(preset(name).model_dump())
+        assert got == {
+            k: type(got[k])(v) if isinstance(v, tuple) else v for k, v in expected.items()
+        }, name
 
 
 def test_parse_assignment_types_values():

@@ -1,0 +1,83 @@
+"""The function each process of a multi-process (multi-machine) field training runs.
+
+One process per machine joins `jax.distributed` (data_parallel.init_process); all of them build
+the same mesh over every device, start from the same parameters (same seed), and feed their own
+rows of each batch. The orchestration layer launches these processes (as Ray actors); tests and
+`kiln bench field` launch them as plain subprocesses with `python -m pipeline.distributed_training`.
+
+`train_on_batches` runs the jitted step over explicit batches, which is what lets a test compare
+two processes, each with half of every batch, against one process with the whole batches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import data_parallel
+
+
+def train_on_batches(config, batches: list, seed: int = 0, mesh=None):
+    """Params after one step per batch (RayBatch of numpy arrays: this process's rows)."""
+    import jax
+
+    from pipeline.sdf_training import build_specs, init_state, make_optimizer, make_train_step
+
+    specs = build_specs(config, background=(1.0, 1.0, 1.0))
+    optimizer = make_optimizer(config)
+    state = init_state(jax.random.PRNGKey(seed), specs, optimizer)
+    mesh = mesh if mesh is not None else data_parallel.data_mesh()
+    state = data_parallel.replicate(state, mesh)
+    step_fn = make_train_step(specs, config, optimizer, mesh)
+    root = jax.random.PRNGKey(seed + 1)
+    for index, batch in enumerate(batches):
+        state, _ = step_fn(
+            state, data_parallel.global_batch(batch, mesh), jax.random.fold_in(root, index)
+        )
+    return jax.tree_util.tree_map(data_parallel.host_value, state["params"]), specs
+
+
+def run_process(args: argparse.Namespace) -> dict:
+    """Join the group, train on this process's rows of the saved batches, save the params."""
+    if args.num_processes > 1:
+        data_parallel.init_process(args.coordinator, args.num_processes, args.process_id)
+    import jax
+
+    from pipeline.checkpoints import to_bytes
+    from pipeline.config import FieldConfig
+    from pipeline.ray_batches import RayBatch
+
+    config = FieldConfig.model_validate_json(Path(args.config).read_text())
+    with np.load(args.batches) as data:
+        rows = data["origins"].shape[1] // args.num_processes
+        own = slice(args.process_id * rows, (args.process_id + 1) * rows)
+        batches = [
+            RayBatch(data["origins"][i, own], data["dirs"][i, own], data["rgb"][i, own])
+            for i in range(data["origins"].shape[0])
+        ]
+    start = time.perf_counter()
+    params, _ = train_on_batches(config, batches, seed=args.seed)
+    seconds = time.perf_counter() - start
+    if args.out:
+        Path(args.out).write_bytes(to_bytes(params, len(batches)))
+    return {"process": args.process_id, "devices": jax.device_count(), "seconds": seconds}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--coordinator", default="127.0.0.1:12355")
+    parser.add_argument("--num-processes", type=int, default=1)
+    parser.add_argument("--process-id", type=int, default=0)
+    parser.add_argument("--config", required=True, help="FieldConfig as JSON")
+    parser.add_argument("--batches", required=True, help=".npz of origins, dirs, rgb [S, R, 3]")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", help="where to write the final params (checkpoint bytes)")
+    print(json.dumps(run_process(parser.parse_args(argv))), flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,113 @@
+"""BakedSDF's field: a signed distance f(z) in contracted space, VolSDF density, and colour.
+
+Terms: `z` are contracted points (contraction.py), |z| < 2; the hash grid sees `(z + 2) / 4` in
+[0, 1]^3. `f` is the signed distance, negative inside; the surface is f = 0.
+Density (VolSDF): `sigma = (1 / beta) * Psi_beta(-f)`, Psi_beta the zero-mean Laplace CDF of
+scale beta, so density is 1/beta deep inside, 1/(2 beta) on the surface, ~0 outside.
+Colour: a diffuse branch of the geometry feature plus a specular branch of the feature, the
+direction reflected about the normal `n = grad f / |grad f|` and `n . d`; `rgb = sigmoid(diffuse
++ specular)` (logits), so the diffuse colour alone is `sigmoid(diffuse)`.
+
+Geometric initialisation: f = |z| - r0 + residual, the residual network's output layer started
+near zero, so training starts from a sphere of radius r0 with |grad f| = 1 (the same role as the
+sphere initialisation of SAL / VolSDF, for a hash-grid field).
+
+Params are a dict pytree: {"grid": hash tables, "sdf": MLP, "diffuse": MLP, "specular": MLP};
+`SdfFieldSpec` holds the static shapes (hashable, so it can be a jit static argument).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from pipeline.hash_encoding import HashGridSpec, encode, feature_dim, init_hash_tables
+from pipeline.mlp import apply_mlp, init_mlp
+from pipeline.spherical_harmonics import sh_encode
+
+
+@dataclass(frozen=True)
+class SdfFieldSpec:
+    """Static architecture of an SDF field (a proposal field has `colour=False`)."""
+
+    grid: HashGridSpec
+    hidden: int = 64
+    depth: int = 2
+    bottleneck: int = 15
+    sphere_radius: float = 0.5
+    colour: bool = True
+    colour_hidden: int = 64
+    sh_degree: int = 4
+
+
+def init_sdf_field(key, spec: SdfFieldSpec) -> dict:
+    """Parameters of a field that starts as the sphere |z| = sphere_radius."""
+    k_grid, k_sdf, k_diff, k_spec = jax.random.split(key, 4)
+    out = 1 + (spec.bottleneck if spec.colour else 0)
+    sizes = (feature_dim(spec.grid), *([spec.hidden] * spec.depth), out)
+    params = {"grid": init_hash_tables(k_grid, spec.grid), "sdf": init_mlp(k_sdf, sizes, 1e-3)}
+    if spec.colour:
+        directional = spec.sh_degree**2 + 1  # reflected direction's SH, and n . d
+        params["diffuse"] = init_mlp(k_diff, (spec.bottleneck, spec.colour_hidden, 3))
+        params["specular"] = init_mlp(
+            k_spec, (spec.bottleneck + directional, spec.colour_hidden, 3), last_scale=0.1
+        )
+    return params
+
+
+def sdf_and_features(params: dict, spec: SdfFieldSpec, z: jnp.ndarray):
+    """f [...] and the geometry feature [..., bottleneck] (empty for a proposal field)."""
+    grid_input = jnp.clip((z + 2.0) / 4.0, 0.0, 1.0)
+    out = apply_mlp(params["sdf"], encode(params["grid"], grid_input, spec.grid))
+    radius = jnp.sqrt(jnp.sum(z * z, axis=-1) + 1e-12)
+    return radius - spec.sphere_radius + out[..., 0], out[..., 1:]
+
+
+def sdf_with_gradient(params: dict, spec: SdfFieldSpec, z: jnp.ndarray):
+    """f [...], features [..., B] and grad_z f [..., 3] (one reverse pass for all points)."""
+
+    def total(zz):
+        f, feat = sdf_and_features(params, spec, zz)
+        return jnp.sum(f), (f, feat)
+
+    grad, (f, feat) = jax.grad(total, has_aux=True)(z)
+    return f, feat, grad
+
+
+def laplace_density(f: jnp.ndarray, beta) -> jnp.ndarray:
+    """VolSDF density (1 / beta) * Psi_beta(-f), written to be finite for any f."""
+    s = -f / beta
+    # Psi(s) = 0.5 exp(s) for s <= 0, 1 - 0.5 exp(-s) otherwise; exp only of non-positive values.
+    psi = jnp.where(s <= 0, 0.5 * jnp.exp(jnp.minimum(s, 0.0)), 1.0 - 0.5 * jnp.exp(-jnp.abs(s)))
+    return psi / beta
+
+
+def annealed_beta(progress, beta_0: float, beta_1: float):
+    """BakedSDF's schedule beta_t = beta_0 (1 + (beta_0 - beta_1) / beta_1 * t^0.8)^-1.
+
+    `progress` t in [0, 1] is the fraction of training done: beta_0 at 0, beta_1 at 1.
+    """
+    t = jnp.clip(progress, 0.0, 1.0)
+    return beta_0 / (1.0 + (beta_0 - beta_1) / beta_1 * t**0.8)
+
+
+def reflect(view_dirs: jnp.ndarray, normals: jnp.ndarray) -> jnp.ndarray:
+    """[..., 3] the direction towards the camera (-view_dirs) reflected about unit normals."""
+    towards_camera = -view_dirs
+    return 2.0 * jnp.sum(towards_camera * normals, -1, keepdims=True) * normals - towards_camera
+
+
+def colour_logits(params: dict, spec: SdfFieldSpec, feat, normals, view_dirs):
+    """Diffuse and specular logits [..., 3] each; rgb = sigmoid(diffuse + specular)."""
+    diffuse = apply_mlp(params["diffuse"], feat)
+    reflected = reflect(view_dirs, normals)
+    n_dot_d = jnp.sum(normals * view_dirs, axis=-1, keepdims=True)
+    specular_in = jnp.concatenate([feat, sh_encode(reflected, spec.sh_degree), n_dot_d], -1)
+    return diffuse, apply_mlp(params["specular"], specular_in)
+
+
+def safe_normalize(v: jnp.ndarray) -> jnp.ndarray:
+    """[..., 3] unit vectors; a zero vector stays finite (becomes ~0)."""
+    return v / jnp.sqrt(jnp.sum(v * v, axis=-1, keepdims=True) + 1e-12)

@@ -1,0 +1,125 @@
+"""Data parallelism: two gloo processes (and two local devices) train exactly like one.
+
+Each of two processes gets half of the rows of every batch; the result must equal, within float
+tolerance, one process trained on the whole batches. The processes are plain subprocesses on
+127.0.0.1 running `python -m pipeline.distributed_training`.
+"""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from pipeline.checkpoints import from_bytes
+from pipeline.config import preset
+from pipeline.distributed_training import train_on_batches
+from pipeline.ray_batches import RayBatch
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def small_config():
+    return preset("tiny").field.model_copy(
+        update={
+            "batch_rays": 64,
+            "far": 6.0,
+            "proposal_samples": (16,),
+            "final_samples": 8,
+            "beta_1": (0.01, 0.005),
+            "eikonal_points": 0,
+        }
+    )
+
+
+def fixed_batches(steps=3, rays=64):
+    rng = np.random.default_rng(0)
+    origins = np.tile(np.array([0.0, -2.5, 0.3], np.float32), (steps, rays, 1))
+    dirs = rng.normal(size=(steps, rays, 3)).astype(np.float32) * 0.2 + [0, 1, 0]
+    dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+    rgb = rng.uniform(size=(steps, rays, 3)).astype(np.float32)
+    return origins, dirs, rgb
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_processes(tmp_path, count, extra_env=None):
+    config_path = tmp_path / "config.json"
+    config_path.write_text(small_config().model_dump_json())
+    origins, dirs, rgb = fixed_batches()
+    np.savez(tmp_path / "batches.npz", origins=origins, dirs=dirs, rgb=rgb)
+    port = free_port()
+    env = {**os.environ, "PYTHONPATH": str(ROOT), **(extra_env or {})}
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "pipeline.distributed_training",
+                "--num-processes",
+                str(count),
+                "--process-id",
+                str(i),
+                "--coordinator",
+                f"127.0.0.1:{port}",
+                "--config",
+                str(config_path),
+                "--batches",
+                str(tmp_path / "batches.npz"),
+                "--out",
+                str(tmp_path / f"params_{i}.npz"),
+            ],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(count)
+    ]
+    reports = []
+    for proc in procs:
+        out, err = proc.communicate(timeout=240)
+        assert proc.returncode == 0, err[-3000:]
+        reports.append(json.loads(out.strip().splitlines()[-1]))
+    assert all(report["devices"] == 2 for report in reports)  # two devices in every mesh
+    return [(tmp_path / f"params_{i}.npz").read_bytes() for i in range(count)]
+
+
+@pytest.fixture(scope="module")
+def reference():
+    origins, dirs, rgb = fixed_batches()
+    batches = [RayBatch(origins[i], dirs[i], rgb[i]) for i in range(len(origins))]
+    params, _ = train_on_batches(small_config(), batches)
+    return params
+
+
+def assert_same_params(a, b, atol=5e-5):
+    """Equal within float tolerance. Reductions over devices sum in another order, and Adam
+    divides each entry's step by its own gradient's scale, so a rounding difference in the
+    near-zero gradient of a barely touched hash entry can move it by a few 1e-5 (the step
+    size itself is about 1e-3 here)."""
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-4, atol=atol)
+
+
+@pytest.mark.slow
+def test_two_gloo_processes_match_one(tmp_path, reference):
+    outputs = run_processes(tmp_path, 2)
+    params = [from_bytes(reference, data)[1] for data in outputs]
+    assert_same_params(params[0], params[1], atol=0.0)  # identical replicas
+    assert_same_params(params[0], reference)  # equal to the single-process run
+
+
+def test_two_local_devices_match_one(tmp_path, reference):
+    flags = "--xla_force_host_platform_device_count=2"
+    (output,) = run_processes(tmp_path, 1, {"XLA_FLAGS": flags})
+    assert_same_params(from_bytes(reference, output)[1], reference)

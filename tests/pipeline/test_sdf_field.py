@@ -1,0 +1,64 @@
+"""BakedSDF's field: VolSDF density, beta schedule, reflection, geometric initialisation."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.stats import laplace
+
+from pipeline.hash_encoding import HashGridSpec
+from pipeline.sdf_field import (
+    SdfFieldSpec,
+    annealed_beta,
+    init_sdf_field,
+    laplace_density,
+    reflect,
+    sdf_and_features,
+    sdf_with_gradient,
+)
+
+SPEC = SdfFieldSpec(HashGridSpec(levels=4, log2_table_size=12, features=2, max_resolution=64))
+
+
+def test_laplace_density_matches_scipy():
+    f = np.linspace(-1.0, 1.0, 201)
+    for beta in (0.1, 0.01):
+        expected = laplace.cdf(-f, scale=beta) / beta
+        np.testing.assert_allclose(
+            laplace_density(jnp.asarray(f), beta), expected, rtol=1e-5, atol=1e-30
+        )
+
+
+def test_density_is_finite_with_finite_gradients_for_extreme_sdf():
+    f = jnp.array([-1e6, -10.0, 0.0, 10.0, 1e6])
+    grad = jax.vmap(jax.grad(lambda x: laplace_density(x, 1e-3)))(f)
+    assert jnp.all(jnp.isfinite(laplace_density(f, 1e-3))) and jnp.all(jnp.isfinite(grad))
+    assert laplace_density(jnp.array(0.0), 0.1) == 5.0  # half of 1/beta on the surface
+
+
+def test_beta_schedule_endpoints_and_monotone():
+    t = jnp.linspace(0, 1, 50)
+    betas = annealed_beta(t, 0.1, 0.001)
+    np.testing.assert_allclose([betas[0], betas[-1]], [0.1, 0.001], rtol=1e-6)
+    assert jnp.all(jnp.diff(betas) < 0)
+
+
+def test_reflection_keeps_angle_to_normal():
+    key1, key2 = jax.random.split(jax.random.PRNGKey(0))
+    n = jax.random.normal(key1, (100, 3))
+    n /= jnp.linalg.norm(n, axis=-1, keepdims=True)
+    d = jax.random.normal(key2, (100, 3))
+    d /= jnp.linalg.norm(d, axis=-1, keepdims=True)
+    r = reflect(d, n)
+    np.testing.assert_allclose(jnp.linalg.norm(r, axis=-1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(jnp.sum(r * n, -1), -jnp.sum(d * n, -1), atol=1e-5)
+
+
+def test_field_starts_as_a_sphere_with_unit_gradient():
+    params = init_sdf_field(jax.random.PRNGKey(0), SPEC)
+    z = jax.random.uniform(jax.random.PRNGKey(1), (500, 3), minval=-1.5, maxval=1.5)
+    f, feat, grad = sdf_with_gradient(params, SPEC, z)
+    np.testing.assert_allclose(f, jnp.linalg.norm(z, axis=-1) - SPEC.sphere_radius, atol=0.02)
+    np.testing.assert_allclose(jnp.linalg.norm(grad, axis=-1), 1.0, atol=0.05)
+    assert feat.shape == (500, SPEC.bottleneck)
+    f_only, _ = sdf_and_features(params, SPEC, z)
+    np.testing.assert_allclose(f_only, f, rtol=1e-6)

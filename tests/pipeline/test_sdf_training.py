@@ -1,0 +1,80 @@
+"""A tiny CPU training run: the loss falls, a killed run resumes to the same parameters."""
+
+import jax
+import numpy as np
+import pytest
+
+from pipeline.cameras import Camera, look_at
+from pipeline.checkpoints import DirectorySink
+from pipeline.config import preset
+from pipeline.ray_batches import pixel_set, sample_batch
+from pipeline.rays import camera_rays
+from pipeline.sdf_training import build_specs, init_params, psnr, render_image, train_sdf_field
+
+
+def sphere_scene(count=6, size=24):
+    """Analytic images of a shaded sphere of radius 0.5 on white: quick ground truth."""
+    images, cameras = [], []
+    for k in range(count):
+        a = 2 * np.pi * k / count
+        eye = [2.5 * np.cos(a), 2.5 * np.sin(a), 0.8]
+        cam = Camera(size, size, size / 2, size / 2, size, size, look_at(eye, [0, 0, 0]))
+        o, d = camera_rays(cam)
+        b = np.sum(o * d, -1)
+        disc = b**2 - (np.sum(o * o, -1) - 0.25)
+        hit = disc > 0
+        t = -b - np.sqrt(np.maximum(disc, 0))
+        normal = (o + t[..., None] * d) / 0.5
+        shade = 0.3 + 0.7 * np.clip(normal @ np.array([0.3, 0.5, 0.8]), 0, 1)
+        image = np.where(hit[..., None], shade[..., None] * np.array([0.9, 0.4, 0.2]), 1.0)
+        images.append(image.astype(np.float32))
+        cameras.append(cam)
+    return images, cameras
+
+
+@pytest.fixture(scope="module")
+def tiny_config():
+    config = preset("tiny").field
+    return config.model_copy(
+        update={
+            "steps": 100,
+            "batch_rays": 256,
+            "warmup_steps": 5,
+            "log_every": 20,
+            "checkpoint_every": 50,
+            "far": 6.0,
+        }
+    )
+
+
+def test_batches_cover_the_pixels():
+    images, cameras = sphere_scene()
+    pixels = pixel_set(images, cameras)
+    batch = sample_batch(jax.random.PRNGKey(0), pixels, 512)
+    np.testing.assert_allclose(np.linalg.norm(batch.dirs, axis=-1), 1.0, atol=1e-5)
+    assert batch.rgb.shape == (512, 3) and float(batch.rgb.max()) <= 1.0
+
+
+def test_training_fits_and_resume_is_exact(tiny_config, tmp_path):
+    images, cameras = sphere_scene()
+    pixels = pixel_set(images, cameras)
+    white = (1.0, 1.0, 1.0)
+    specs = build_specs(tiny_config, white)
+    start = render_image(init_params(jax.random.PRNGKey(3), specs), specs, tiny_config, cameras[1])
+    full = train_sdf_field(pixels, tiny_config, white, seed=3)
+    end = render_image(full.params, full.specs, tiny_config, cameras[1])
+    assert psnr(end["rgb"], images[1]) > psnr(start["rgb"], images[1]) + 3.0
+    assert np.all(np.isfinite(end["depth"])) and end["normal"].shape == (24, 24, 3)
+    # A run killed after 50 steps and resumed from its checkpoint ends where the full run did.
+    sink = DirectorySink(tmp_path / "ckpt")
+    first = train_sdf_field(pixels, tiny_config, white, seed=3, checkpoints=sink, stop_after=50)
+    assert first.history[-1].step == 50
+    resumed = train_sdf_field(pixels, tiny_config, white, seed=3, checkpoints=sink)
+    assert resumed.resumed_from == 50
+    leaves = zip(
+        jax.tree_util.tree_leaves(full.params),
+        jax.tree_util.tree_leaves(resumed.params),
+        strict=True,
+    )
+    for a, b in leaves:
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
