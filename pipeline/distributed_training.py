@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import time
 from pathlib import Path
 
@@ -21,8 +22,11 @@ import numpy as np
 from pipeline import data_parallel
 
 
-def train_on_batches(config, batches: list, seed: int = 0, mesh=None):
-    """Params after one step per batch (RayBatch of numpy arrays: this process's rows)."""
+def train_on_batches(config, batches: list, seed: int = 0, mesh=None, step_seconds=None):
+    """Params after one step per batch (RayBatch of numpy arrays: this process's rows).
+
+    If `step_seconds` is a list, each step's wall time (synchronised) is appended to it.
+    """
     import jax
 
     from pipeline.sdf_training import build_specs, init_state, make_optimizer, make_train_step
@@ -35,9 +39,13 @@ def train_on_batches(config, batches: list, seed: int = 0, mesh=None):
     step_fn = make_train_step(specs, config, optimizer, mesh)
     root = jax.random.PRNGKey(seed + 1)
     for index, batch in enumerate(batches):
-        state, _ = step_fn(
+        start = time.perf_counter()
+        state, metrics = step_fn(
             state, data_parallel.global_batch(batch, mesh), jax.random.fold_in(root, index)
         )
+        if step_seconds is not None:
+            jax.block_until_ready(metrics)
+            step_seconds.append(time.perf_counter() - start)
     return jax.tree_util.tree_map(data_parallel.host_value, state["params"]), specs
 
 
@@ -59,12 +67,17 @@ def run_process(args: argparse.Namespace) -> dict:
             RayBatch(data["origins"][i, own], data["dirs"][i, own], data["rgb"][i, own])
             for i in range(data["origins"].shape[0])
         ]
-    start = time.perf_counter()
-    params, _ = train_on_batches(config, batches, seed=args.seed)
-    seconds = time.perf_counter() - start
+    step_seconds: list[float] = []
+    params, _ = train_on_batches(config, batches, seed=args.seed, step_seconds=step_seconds)
     if args.out:
         Path(args.out).write_bytes(to_bytes(params, len(batches)))
-    return {"process": args.process_id, "devices": jax.device_count(), "seconds": seconds}
+    return {
+        "process": args.process_id,
+        "devices": jax.device_count(),
+        "device_kind": jax.devices()[0].device_kind,
+        "step_seconds": step_seconds,  # the first includes compilation
+        "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+    }
 
 
 def main(argv: list[str] | None = None) -> None:

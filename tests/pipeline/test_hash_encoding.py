@@ -1,4 +1,5 @@
-"""Hash encoding: brute-force agreement, exact vertices, continuity, gradients, jit and vmap."""
+"""Hash encoding: brute-force agreement, exact vertices, continuity, gradients, jit and vmap,
+and the closed-form Jacobian of `encode_with_jacobian` against autodiff."""
 
 import math
 
@@ -8,7 +9,13 @@ import numpy as np
 import pytest
 
 from pipeline.errors import ConfigError
-from pipeline.hash_encoding import HashGridSpec, encode, feature_dim, init_hash_tables
+from pipeline.hash_encoding import (
+    HashGridSpec,
+    encode,
+    encode_with_jacobian,
+    feature_dim,
+    init_hash_tables,
+)
 
 # Powers of two (4, 8, 16, 32): vertices i / N are exact in float32. Levels 0-1 dense, 2-3 hashed.
 POW2_SPEC = HashGridSpec(levels=4, log2_table_size=10, min_resolution=4, max_resolution=32)
@@ -248,3 +255,84 @@ def test_jit_and_vmap_match_eager():
     atol = 2 * max(spec.resolutions) * np.finfo(np.float32).eps
     for compiled in (jitted, mapped, per_table[0], per_table[1] / 2):
         np.testing.assert_allclose(compiled, eager, atol=atol)
+
+
+def jacobian_atol(spec: HashGridSpec) -> float:
+    """Jacobian entries reach 2 N_max max|t| (= 2 N_max here); two float32 evaluations of the
+    same derivative differ by a few 1e-7 of that, a wrong weight by order N_max."""
+    return 1e-5 * max(spec.resolutions)
+
+
+@SPECS
+def test_encode_with_jacobian_features_are_encode(spec):
+    tables = random_tables(spec)
+    rng = np.random.default_rng(8)
+    # Not lattice points: the position x * N rounds, and must round the same way in both.
+    points = jnp.asarray(
+        np.concatenate([rng.uniform(-0.2, 1.2, (300, 3)), special_points(spec)]), jnp.float32
+    )
+    features, jacobian = encode_with_jacobian(tables, points, spec)
+    assert jacobian.shape == (len(points), feature_dim(spec), 3)
+    np.testing.assert_array_equal(features, encode(tables, points, spec))
+
+
+@SPECS
+def test_jacobian_matches_autodiff(spec):
+    tables = random_tables(spec)
+    # Lattice points keep x * N exact (see lattice_points), and the special points hold the
+    # vertices, faces and cube corners, where both must take the gradient of the same cell.
+    points = jnp.concatenate(
+        [
+            jnp.asarray(lattice_points(np.random.default_rng(9), 0, 1, 200), jnp.float32),
+            special_points(spec),
+        ]
+    )
+    expected = jax.jit(jax.vmap(jax.jacfwd(lambda p: encode(tables, p, spec))))(points)
+    _, jacobian = encode_with_jacobian(tables, points, spec)
+    assert jnp.all(jnp.isfinite(jacobian))
+    np.testing.assert_allclose(jacobian, expected, rtol=0, atol=jacobian_atol(spec))
+
+
+def test_jacobian_is_zero_along_clamped_axes():
+    spec = ODD_SPEC
+    tables = random_tables(spec)
+    points = jnp.array([[-0.5, 0.5, 0.5], [1.5, 1.0, 0.0], [2.0, -1.0, 0.3], [0.2, 0.7, 1.01]])
+    _, jacobian = encode_with_jacobian(tables, points, spec)
+    outside = np.asarray((points < 0) | (points > 1))
+    # [points, features, axes]: every feature's derivative along a clamped axis is 0.
+    assert jnp.all(jacobian[np.broadcast_to(outside[:, None, :], jacobian.shape)] == 0)
+    # The axes that are not clamped keep their gradient.
+    assert jnp.all(jnp.any(jacobian != 0, axis=1)[~outside])
+
+
+@SPECS
+def test_eikonal_table_gradient_matches_second_order_autodiff(spec):
+    tables, points = random_tables(spec), special_points(spec)
+    # A head that makes |grad f| of order 1, as the eikonal loss wants it.
+    head = scalar_head(spec) / max(spec.resolutions)
+
+    def eikonal(grad_f):
+        return jnp.mean((jnp.linalg.norm(grad_f, axis=-1) - 1) ** 2)
+
+    def closed_form(t):
+        return eikonal(jnp.einsum("nki,k->ni", encode_with_jacobian(t, points, spec)[1], head))
+
+    def second_order(t):
+        return eikonal(jax.grad(lambda x: jnp.sum(encode(t, x, spec) @ head))(points))
+
+    got = jax.jit(jax.grad(closed_form))(tables)
+    expected = jax.jit(jax.grad(second_order))(tables)
+    assert jnp.any(expected != 0)
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-5 * float(jnp.max(jnp.abs(expected))))
+
+
+def test_encode_with_jacobian_under_jit_and_vmap():
+    spec = POW2_SPEC
+    tables = random_tables(spec)
+    points = jnp.asarray(np.random.default_rng(10).uniform(-0.1, 1.1, (4, 5, 3)), jnp.float32)
+    features, jacobian = encode_with_jacobian(tables, points, spec)
+    assert features.shape == (4, 5, feature_dim(spec))
+    assert jacobian.shape == (4, 5, feature_dim(spec), 3)
+    mapped = jax.vmap(jax.vmap(lambda p: encode_with_jacobian(tables, p, spec)))(points)
+    np.testing.assert_array_equal(mapped[0], features)
+    np.testing.assert_array_equal(mapped[1], jacobian)
