@@ -3,7 +3,7 @@
 One process per machine joins `jax.distributed` (data_parallel.init_process); all of them build
 the same mesh over every device, start from the same parameters (same seed), and feed their own
 rows of each batch. The orchestration layer launches these processes (as Ray actors); tests and
-`kiln bench field` launch them as plain subprocesses with `python -m pipeline.distributed_training`.
+`kiln bench field` launch them as plain subprocesses on 127.0.0.1 (`launch_local`).
 
 `train_on_batches` runs the jitted step over explicit batches, which is what lets a test compare
 two processes, each with half of every batch, against one process with the whole batches.
@@ -13,7 +13,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
+import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -78,6 +82,56 @@ def run_process(args: argparse.Namespace) -> dict:
         "step_seconds": step_seconds,  # the first includes compilation
         "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
     }
+
+
+def launch_local(
+    processes: int,
+    devices: int,
+    config_path: Path,
+    batches_path: Path,
+    out_dir: Path | None = None,
+    timeout_s: float = 900,
+) -> list[dict]:
+    """Run `processes` training processes on 127.0.0.1, each with `devices` XLA CPU devices
+    (GPUs where there are some), and return each one's report. With `out_dir`, process i
+    writes its final params to `out_dir / f"params_{i}.npz"`."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    if devices > 1:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    procs = []
+    for i in range(processes):
+        command = [
+            sys.executable,
+            "-m",
+            "pipeline.distributed_training",
+            "--num-processes",
+            str(processes),
+            "--process-id",
+            str(i),
+            "--coordinator",
+            f"127.0.0.1:{port}",
+            "--config",
+            str(config_path),
+            "--batches",
+            str(batches_path),
+        ]
+        if out_dir is not None:
+            command += ["--out", str(Path(out_dir) / f"params_{i}.npz")]
+        procs.append(
+            subprocess.Popen(
+                command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+            )
+        )
+    reports = []
+    for proc in procs:
+        out, err = proc.communicate(timeout=timeout_s)
+        if proc.returncode != 0:
+            raise RuntimeError(f"training process failed: {err[-3000:]}")
+        reports.append(json.loads(out.strip().splitlines()[-1]))
+    return reports
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -14,11 +14,8 @@ share the same cores (two processes on a 2-core machine) cannot exceed 1 / worke
 
 from __future__ import annotations
 
-import json
 import os
 import platform
-import socket
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -26,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.config import FieldConfig
+from pipeline.distributed_training import launch_local
 
 CASES = {"1_process": (1, 1), "2_processes_gloo": (2, 1), "2_local_devices": (1, 2)}
 
@@ -45,43 +43,6 @@ def synthetic_batches(config: FieldConfig, steps: int, seed: int = 0) -> dict[st
     }
 
 
-def run_case(folder: Path, processes: int, devices: int, timeout_s: float) -> list[dict]:
-    """Launch the processes of one case and return each one's report."""
-    port = _free_port()
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    if devices > 1:
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
-    commands = [
-        [
-            sys.executable,
-            "-m",
-            "pipeline.distributed_training",
-            "--num-processes",
-            str(processes),
-            "--process-id",
-            str(i),
-            "--coordinator",
-            f"127.0.0.1:{port}",
-            "--config",
-            str(folder / "config.json"),
-            "--batches",
-            str(folder / "batches.npz"),
-        ]
-        for i in range(processes)
-    ]
-    procs = [
-        subprocess.Popen(c, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        for c in commands
-    ]
-    reports = []
-    for proc in procs:
-        out, err = proc.communicate(timeout=timeout_s)
-        if proc.returncode != 0:
-            raise RuntimeError(f"benchmark process failed: {err[-2000:]}")
-        reports.append(json.loads(out.strip().splitlines()[-1]))
-    return reports
-
-
 def benchmark_field(config: FieldConfig, steps: int = 6, timeout_s: float = 900) -> dict:
     """The benchmark's JSON object (design.md, "Benchmarks")."""
     if steps < 2:
@@ -93,7 +54,13 @@ def benchmark_field(config: FieldConfig, steps: int = 6, timeout_s: float = 900)
         (folder / "config.json").write_text(config.model_dump_json())
         np.savez(folder / "batches.npz", **synthetic_batches(config, steps))
         for case, (processes, devices) in CASES.items():
-            reports = run_case(folder, processes, devices, timeout_s)
+            reports = launch_local(
+                processes,
+                devices,
+                folder / "config.json",
+                folder / "batches.npz",
+                timeout_s=timeout_s,
+            )
             device_kind = reports[0]["device_kind"]
             # A step ends when the slowest process finishes it.
             per_step = np.max([r["step_seconds"][1:] for r in reports], axis=0)
@@ -142,9 +109,3 @@ def _machine() -> dict:
         "cpus": os.cpu_count(),
         "python": sys.version.split()[0],
     }
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]

@@ -2,15 +2,8 @@
 
 Each of two processes gets half of the rows of every batch; the result must equal, within float
 tolerance, one process trained on the whole batches. The processes are plain subprocesses on
-127.0.0.1 running `python -m pipeline.distributed_training`.
+127.0.0.1 (`launch_local`).
 """
-
-import json
-import os
-import socket
-import subprocess
-import sys
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -18,10 +11,8 @@ import pytest
 
 from pipeline.checkpoints import from_bytes
 from pipeline.config import preset
-from pipeline.distributed_training import train_on_batches
+from pipeline.distributed_training import launch_local, train_on_batches
 from pipeline.ray_batches import RayBatch
-
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def small_config():
@@ -46,50 +37,12 @@ def fixed_batches(steps=3, rays=64):
     return origins, dirs, rgb
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def run_processes(tmp_path, count, extra_env=None):
+def run_processes(tmp_path, count, devices=1):
     config_path = tmp_path / "config.json"
     config_path.write_text(small_config().model_dump_json())
     origins, dirs, rgb = fixed_batches()
     np.savez(tmp_path / "batches.npz", origins=origins, dirs=dirs, rgb=rgb)
-    port = free_port()
-    env = {**os.environ, "PYTHONPATH": str(ROOT), **(extra_env or {})}
-    procs = [
-        subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "pipeline.distributed_training",
-                "--num-processes",
-                str(count),
-                "--process-id",
-                str(i),
-                "--coordinator",
-                f"127.0.0.1:{port}",
-                "--config",
-                str(config_path),
-                "--batches",
-                str(tmp_path / "batches.npz"),
-                "--out",
-                str(tmp_path / f"params_{i}.npz"),
-            ],
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        for i in range(count)
-    ]
-    reports = []
-    for proc in procs:
-        out, err = proc.communicate(timeout=240)
-        assert proc.returncode == 0, err[-3000:]
-        reports.append(json.loads(out.strip().splitlines()[-1]))
+    reports = launch_local(count, devices, config_path, tmp_path / "batches.npz", tmp_path, 240)
     assert all(report["devices"] == 2 for report in reports)  # two devices in every mesh
     return [(tmp_path / f"params_{i}.npz").read_bytes() for i in range(count)]
 
@@ -120,6 +73,5 @@ def test_two_gloo_processes_match_one(tmp_path, reference):
 
 
 def test_two_local_devices_match_one(tmp_path, reference):
-    flags = "--xla_force_host_platform_device_count=2"
-    (output,) = run_processes(tmp_path, 1, {"XLA_FLAGS": flags})
+    (output,) = run_processes(tmp_path, 1, devices=2)
     assert_same_params(from_bytes(reference, output)[1], reference)

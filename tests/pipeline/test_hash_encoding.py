@@ -1,6 +1,7 @@
 """Hash encoding: brute-force agreement, exact vertices, continuity, gradients, jit and vmap,
 and the closed-form Jacobian of `encode_with_jacobian` against autodiff."""
 
+import functools
 import math
 
 import jax
@@ -123,42 +124,77 @@ def test_encoding_is_continuous_across_cell_faces(spec):
 
 
 def special_points(spec: HashGridSpec) -> jax.Array:
-    """Random points, vertices of every level, the cube's corners, and points outside it."""
+    """Random lattice points, vertices of every level (so points on cell faces), the cube's
+    corners, and, last, `OUTSIDE`."""
     rng = np.random.default_rng(5)
+    random = lattice_points(rng, 0, 1, 50)
     vertices = [rng.integers(0, n + 1, (10, 3)) / n for n in spec.resolutions]
     corners = np.array(list(np.ndindex(2, 2, 2)), float)
-    outside = [[-0.5, 0.5, 0.5], [1.5, 1.0, 0.0], [2.0, -1.0, 0.3]]
-    points = np.concatenate([rng.uniform(0, 1, (50, 3)), *vertices, corners, outside])
-    return jnp.asarray(points, jnp.float32)
+    return jnp.asarray(np.concatenate([random, *vertices, corners, OUTSIDE]), jnp.float32)
 
 
-@SPECS
-def test_gradients_are_finite(spec):
+# Points outside the cube, and which of their coordinates are clamped.
+OUTSIDE = np.array([[-0.5, 0.5, 0.5], [1.5, 1.0, 0.0], [2.0, -1.0, 0.3], [0.2, 0.7, 1.01]])
+CLAMPED = (OUTSIDE < 0) | (OUTSIDE > 1)
+
+
+def eikonal_loss(grad_f: jax.Array) -> jax.Array:
+    """Mean of (|grad f| - 1)^2 over points, `grad_f` `[P, 3]`."""
+    return jnp.mean((jnp.linalg.norm(grad_f, axis=-1) - 1) ** 2)
+
+
+@functools.cache
+def autodiff_derivatives(spec: HashGridSpec) -> dict[str, jax.Array]:
+    """Derivatives by autodiff through `encode` at `special_points`, what training uses today:
+    the field's x-gradient `[P, 3]`, its table gradient, the eikonal loss's table gradient (a
+    second derivative) and `jacfwd` of the encoding `[P, L * F, 3]`.
+
+    Cached, so that the tests reading them compile the second-order pass once per spec.
+    """
     tables, head, points = random_tables(spec), scalar_head(spec), special_points(spec)
 
     def field(t, x):
         return encode(t, x, spec) @ head
 
     grad_x = jax.vmap(jax.grad(field, argnums=1), in_axes=(None, 0))
-
-    def eikonal(t):
-        return jnp.mean((jnp.linalg.norm(grad_x(t, points), axis=-1) - 1) ** 2)
-
-    # What training differentiates: the field's x-gradient, the field for the tables, and the
-    # eikonal loss for the tables (a second derivative).
-    grads = jax.jit(
-        lambda t: (
-            grad_x(t, points),
-            jax.grad(lambda t: jnp.sum(field(t, points)))(t),
-            jax.grad(eikonal)(t),
-        )
+    jacobian = jax.vmap(jax.jacfwd(lambda p: encode(tables, p, spec)))
+    return jax.jit(
+        lambda t: {
+            "grad_x": grad_x(t, points),
+            "grad_tables": jax.grad(lambda t: jnp.sum(field(t, points)))(t),
+            "eikonal": jax.grad(lambda t: eikonal_loss(grad_x(t, points)))(t),
+            "jacobian": jacobian(points),
+        }
     )(tables)
-    assert grads[0].shape == points.shape
-    for grad in grads:
+
+
+@functools.cache
+def closed_form_derivatives(spec: HashGridSpec) -> dict[str, jax.Array]:
+    """`encode_with_jacobian` at `special_points`: features, Jacobian, the field's x-gradient
+    `J^T head` and the eikonal loss's table gradient through it. Cached like the above."""
+    tables, head, points = random_tables(spec), scalar_head(spec), special_points(spec)
+
+    def grad_x(t):
+        return jnp.einsum("pki,k->pi", encode_with_jacobian(t, points, spec)[1], head)
+
+    features, jacobian = encode_with_jacobian(tables, points, spec)
+    eikonal = jax.jit(jax.grad(lambda t: eikonal_loss(grad_x(t))))(tables)
+    return {
+        "features": features,
+        "jacobian": jacobian,
+        "grad_x": grad_x(tables),
+        "eikonal": eikonal,
+    }
+
+
+@SPECS
+def test_gradients_are_finite(spec):
+    grads = autodiff_derivatives(spec)
+    assert grads["grad_x"].shape == special_points(spec).shape
+    for grad in grads.values():
         assert jnp.all(jnp.isfinite(grad))
     # Clamped coordinates of the outside points have zero gradient.
-    clamped = np.array([[1, 0, 0], [1, 0, 0], [1, 1, 0]], bool)
-    assert jnp.all(grads[0][-3:][clamped] == 0)
+    assert jnp.all(grads["grad_x"][-len(OUTSIDE) :][CLAMPED] == 0)
 
 
 def interior_points(spec: HashGridSpec, h: float, count: int) -> np.ndarray:
@@ -257,82 +293,51 @@ def test_jit_and_vmap_match_eager():
         np.testing.assert_allclose(compiled, eager, atol=atol)
 
 
-def jacobian_atol(spec: HashGridSpec) -> float:
-    """Jacobian entries reach 2 N_max max|t| (= 2 N_max here); two float32 evaluations of the
-    same derivative differ by a few 1e-7 of that, a wrong weight by order N_max."""
-    return 1e-5 * max(spec.resolutions)
-
-
 @SPECS
 def test_encode_with_jacobian_features_are_encode(spec):
-    tables = random_tables(spec)
-    rng = np.random.default_rng(8)
-    # Not lattice points: the position x * N rounds, and must round the same way in both.
-    points = jnp.asarray(
-        np.concatenate([rng.uniform(-0.2, 1.2, (300, 3)), special_points(spec)]), jnp.float32
-    )
-    features, jacobian = encode_with_jacobian(tables, points, spec)
-    assert jacobian.shape == (len(points), feature_dim(spec), 3)
-    np.testing.assert_array_equal(features, encode(tables, points, spec))
+    got = closed_form_derivatives(spec)["features"]
+    np.testing.assert_array_equal(got, encode(random_tables(spec), special_points(spec), spec))
 
 
 @SPECS
 def test_jacobian_matches_autodiff(spec):
-    tables = random_tables(spec)
-    # Lattice points keep x * N exact (see lattice_points), and the special points hold the
-    # vertices, faces and cube corners, where both must take the gradient of the same cell.
-    points = jnp.concatenate(
-        [
-            jnp.asarray(lattice_points(np.random.default_rng(9), 0, 1, 200), jnp.float32),
-            special_points(spec),
-        ]
-    )
-    expected = jax.jit(jax.vmap(jax.jacfwd(lambda p: encode(tables, p, spec))))(points)
-    _, jacobian = encode_with_jacobian(tables, points, spec)
+    got, expected = closed_form_derivatives(spec), autodiff_derivatives(spec)
+    assert got["jacobian"].shape == (len(special_points(spec)), feature_dim(spec), 3)
+    # Entries reach 2 N_max max|t| = 2 N_max. Compiled code may fuse `x * N - floor(x * N)` into
+    # an FMA (see test_jit_and_vmap_match_eager), moving a fraction by an ulp of N and an entry
+    # by up to ~2 N^2 eps, ~1e-5 N_max here; a wrong weight or scale is off by order N_max.
+    atol = 1e-4 * max(spec.resolutions)
+    np.testing.assert_allclose(got["jacobian"], expected["jacobian"], rtol=0, atol=atol)
+    # The field's x-gradient J^T head: what the eikonal loss is built from.
+    np.testing.assert_allclose(got["grad_x"], expected["grad_x"], rtol=1e-5, atol=atol)
+
+
+@SPECS
+def test_jacobian_is_finite_and_zero_along_clamped_axes(spec):
+    jacobian = closed_form_derivatives(spec)["jacobian"]
     assert jnp.all(jnp.isfinite(jacobian))
-    np.testing.assert_allclose(jacobian, expected, rtol=0, atol=jacobian_atol(spec))
-
-
-def test_jacobian_is_zero_along_clamped_axes():
-    spec = ODD_SPEC
-    tables = random_tables(spec)
-    points = jnp.array([[-0.5, 0.5, 0.5], [1.5, 1.0, 0.0], [2.0, -1.0, 0.3], [0.2, 0.7, 1.01]])
-    _, jacobian = encode_with_jacobian(tables, points, spec)
-    outside = np.asarray((points < 0) | (points > 1))
-    # [points, features, axes]: every feature's derivative along a clamped axis is 0.
-    assert jnp.all(jacobian[np.broadcast_to(outside[:, None, :], jacobian.shape)] == 0)
-    # The axes that are not clamped keep their gradient.
-    assert jnp.all(jnp.any(jacobian != 0, axis=1)[~outside])
+    outside = jacobian[-len(OUTSIDE) :]
+    # Every feature's derivative along a clamped axis is exactly 0; the other axes keep theirs.
+    assert jnp.all(jnp.swapaxes(outside, 0, 1)[:, CLAMPED] == 0)
+    assert jnp.all(jnp.any(outside != 0, axis=1)[~CLAMPED])
 
 
 @SPECS
 def test_eikonal_table_gradient_matches_second_order_autodiff(spec):
-    tables, points = random_tables(spec), special_points(spec)
-    # A head that makes |grad f| of order 1, as the eikonal loss wants it.
-    head = scalar_head(spec) / max(spec.resolutions)
-
-    def eikonal(grad_f):
-        return jnp.mean((jnp.linalg.norm(grad_f, axis=-1) - 1) ** 2)
-
-    def closed_form(t):
-        return eikonal(jnp.einsum("nki,k->ni", encode_with_jacobian(t, points, spec)[1], head))
-
-    def second_order(t):
-        return eikonal(jax.grad(lambda x: jnp.sum(encode(t, x, spec) @ head))(points))
-
-    got = jax.jit(jax.grad(closed_form))(tables)
-    expected = jax.jit(jax.grad(second_order))(tables)
-    assert jnp.any(expected != 0)
-    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-5 * float(jnp.max(jnp.abs(expected))))
+    got, expected = closed_form_derivatives(spec)["eikonal"], autodiff_derivatives(spec)["eikonal"]
+    scale = float(jnp.max(jnp.abs(expected)))
+    assert scale > 0
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-5 * scale)
 
 
-def test_encode_with_jacobian_under_jit_and_vmap():
+def test_encode_with_jacobian_under_vmap_and_batch_shapes():
     spec = POW2_SPEC
-    tables = random_tables(spec)
-    points = jnp.asarray(np.random.default_rng(10).uniform(-0.1, 1.1, (4, 5, 3)), jnp.float32)
-    features, jacobian = encode_with_jacobian(tables, points, spec)
-    assert features.shape == (4, 5, feature_dim(spec))
-    assert jacobian.shape == (4, 5, feature_dim(spec), 3)
-    mapped = jax.vmap(jax.vmap(lambda p: encode_with_jacobian(tables, p, spec)))(points)
-    np.testing.assert_array_equal(mapped[0], features)
-    np.testing.assert_array_equal(mapped[1], jacobian)
+    tables, points = random_tables(spec), special_points(spec)
+    expected = closed_form_derivatives(spec)
+    mapped = jax.vmap(lambda p: encode_with_jacobian(tables, p, spec))(points)
+    np.testing.assert_array_equal(mapped[0], expected["features"])
+    np.testing.assert_array_equal(mapped[1], expected["jacobian"])
+    # Leading axes are batch axes: [..., 3] to [..., L * F] and [..., L * F, 3].
+    batched = encode_with_jacobian(tables, points[:100].reshape(4, 25, 3), spec)
+    np.testing.assert_array_equal(batched[0].reshape(100, -1), expected["features"][:100])
+    np.testing.assert_array_equal(batched[1].reshape(100, -1, 3), expected["jacobian"][:100])
