@@ -97,6 +97,10 @@ class FieldConfig(StrictModel):
         min_length=2,
         description="final beta per proposal level, then the field",
     )
+    init_radius: float = Field(0.5, gt=0, lt=2, description="starting ball, contracted units")
+    init_shell_radius: float = Field(
+        1.9, gt=0, lt=2, description="unbounded scenes: starting far dome, contracted units"
+    )
     eikonal_weight: float = Field(0.1, ge=0)
     eikonal_points: int = Field(
         1024, ge=0, description="random points per step for the eikonal loss"

@@ -8,9 +8,11 @@ Colour: a diffuse branch of the geometry feature plus a specular branch of the f
 direction reflected about the normal `n = grad f / |grad f|` and `n . d`; `rgb = sigmoid(diffuse
 + specular)` (logits), so the diffuse colour alone is `sigmoid(diffuse)`.
 
-Geometric initialisation: f = |z| - r0 + residual, the residual network's output layer started
-near zero, so training starts from a sphere of radius r0 with |grad f| = 1 (the same role as the
-sphere initialisation of SAL / VolSDF, for a hash-grid field).
+Geometric initialisation: f = f0(z) + residual, the residual network's output layer started
+near zero, so training starts from a known shape with |grad f| = 1 (the role of the sphere
+initialisation of SAL / VolSDF, for a hash-grid field): f0 = |z| - r0, a ball; for unbounded
+scenes the union with a dome beyond |z| = r1 (min(|z| - r0, r1 - |z|)), so that rays towards
+the background also start on a surface.
 
 Params are a dict pytree: {"grid": hash tables, "sdf": MLP, "diffuse": MLP, "specular": MLP};
 `SdfFieldSpec` holds the static shapes (hashable, so it can be a jit static argument).
@@ -37,6 +39,7 @@ class SdfFieldSpec:
     depth: int = 2
     bottleneck: int = 15
     sphere_radius: float = 0.5
+    shell_radius: float | None = None  # unbounded scenes: also start with a dome at this |z|
     colour: bool = True
     colour_hidden: int = 64
     sh_degree: int = 4
@@ -61,8 +64,18 @@ def sdf_and_features(params: dict, spec: SdfFieldSpec, z: jnp.ndarray):
     """f [...] and the geometry feature [..., bottleneck] (empty for a proposal field)."""
     grid_input = jnp.clip((z + 2.0) / 4.0, 0.0, 1.0)
     out = apply_mlp(params["sdf"], encode(params["grid"], grid_input, spec.grid))
+    return _initial_sdf(z, spec) + out[..., 0], out[..., 1:]
+
+
+def _initial_sdf(z: jnp.ndarray, spec: SdfFieldSpec) -> jnp.ndarray:
+    """The field's starting shape: a ball of `sphere_radius`, and for unbounded scenes the
+    union with everything beyond `shell_radius` (a dome in contracted space standing for the
+    far background, which then has a surface to learn from). Both are exact distances."""
     radius = jnp.sqrt(jnp.sum(z * z, axis=-1) + 1e-12)
-    return radius - spec.sphere_radius + out[..., 0], out[..., 1:]
+    ball = radius - spec.sphere_radius
+    if spec.shell_radius is None:
+        return ball
+    return jnp.minimum(ball, spec.shell_radius - radius)
 
 
 def sdf_with_gradient(params: dict, spec: SdfFieldSpec, z: jnp.ndarray):

@@ -66,8 +66,24 @@ def grid_spec(config: HashGridConfig) -> HashGridSpec:
 
 def build_specs(config: FieldConfig, background: tuple[float, float, float] | None) -> FieldSpecs:
     """Static specs of the field, its proposal levels and the sampling."""
-    main = SdfFieldSpec(grid_spec(config.grid), config.hidden, config.depth, config.bottleneck)
-    proposal = SdfFieldSpec(grid_spec(config.proposal_grid), hidden=32, depth=1, colour=False)
+    # A masked scene (a background colour) is one object; an unbounded one also has a far dome.
+    shell = None if background is not None else config.init_shell_radius
+    main = SdfFieldSpec(
+        grid_spec(config.grid),
+        config.hidden,
+        config.depth,
+        config.bottleneck,
+        sphere_radius=config.init_radius,
+        shell_radius=shell,
+    )
+    proposal = SdfFieldSpec(
+        grid_spec(config.proposal_grid),
+        hidden=32,
+        depth=1,
+        colour=False,
+        sphere_radius=config.init_radius,
+        shell_radius=shell,
+    )
     render = RenderSpec(
         config.near, config.far, tuple(config.proposal_samples), config.final_samples, background
     )

@@ -62,3 +62,13 @@ def test_field_starts_as_a_sphere_with_unit_gradient():
     assert feat.shape == (500, SPEC.bottleneck)
     f_only, _ = sdf_and_features(params, SPEC, z)
     np.testing.assert_allclose(f_only, f, rtol=1e-6)
+
+
+def test_unbounded_field_starts_as_ball_and_far_dome():
+    spec = SdfFieldSpec(SPEC.grid, sphere_radius=0.5, shell_radius=1.9)
+    params = init_sdf_field(jax.random.PRNGKey(0), spec)
+    z = jax.random.uniform(jax.random.PRNGKey(2), (500, 3), minval=-1.15, maxval=1.15)
+    radius = jnp.linalg.norm(z, axis=-1)
+    f, _ = sdf_and_features(params, spec, z)
+    np.testing.assert_allclose(f, jnp.minimum(radius - 0.5, 1.9 - radius), atol=0.02)
+    assert jnp.all(f[radius > 1.9] < 0) and jnp.all(f[(radius > 0.6) & (radius < 1.8)] > 0)
