@@ -25,7 +25,13 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from pipeline.hash_encoding import HashGridSpec, encode, feature_dim, init_hash_tables
+from pipeline.hash_encoding import (
+    HashGridSpec,
+    encode,
+    encode_with_jacobian,
+    feature_dim,
+    init_hash_tables,
+)
 from pipeline.mlp import apply_mlp, init_mlp
 from pipeline.spherical_harmonics import sh_encode
 
@@ -79,14 +85,22 @@ def _initial_sdf(z: jnp.ndarray, spec: SdfFieldSpec) -> jnp.ndarray:
 
 
 def sdf_with_gradient(params: dict, spec: SdfFieldSpec, z: jnp.ndarray):
-    """f [...], features [..., B] and grad_z f [..., 3] (one reverse pass for all points)."""
+    """f [...], features [..., B] and grad_z f [..., 3].
 
-    def total(zz):
-        f, feat = sdf_and_features(params, spec, zz)
-        return jnp.sum(f), (f, feat)
-
-    grad, (f, feat) = jax.grad(total, has_aux=True)(z)
-    return f, feat, grad
+    The gradient is assembled by the chain rule from the hash grid's closed-form x-Jacobian
+    (hash_encoding.encode_with_jacobian), the MLP's vector-Jacobian product and the initial
+    shape's gradient, instead of reverse-mode autodiff through the grid: the eikonal loss then
+    differentiates it w.r.t. the tables with a first-order pass (several times cheaper on CPU).
+    """
+    grid_input = jnp.clip((z + 2.0) / 4.0, 0.0, 1.0)
+    encoded, jacobian = encode_with_jacobian(params["grid"], grid_input, spec.grid)
+    out, mlp_vjp = jax.vjp(lambda e: apply_mlp(params["sdf"], e), encoded)
+    (d_encoded,) = mlp_vjp(jnp.zeros_like(out).at[..., 0].set(1.0))
+    # d grid_input / d z = 1/4 inside the grid; clamping is handled by the Jacobian (0 outside).
+    inside = jnp.all(jnp.abs(z) < 2.0, axis=-1, keepdims=True)
+    grid_grad = 0.25 * jnp.einsum("...k,...ki->...i", d_encoded, jacobian) * inside
+    init_grad = jax.grad(lambda zz: jnp.sum(_initial_sdf(zz, spec)))(z)
+    return _initial_sdf(z, spec) + out[..., 0], out[..., 1:], init_grad + grid_grad
 
 
 def laplace_density(f: jnp.ndarray, beta) -> jnp.ndarray:

@@ -72,3 +72,18 @@ def test_unbounded_field_starts_as_ball_and_far_dome():
     f, _ = sdf_and_features(params, spec, z)
     np.testing.assert_allclose(f, jnp.minimum(radius - 0.5, 1.9 - radius), atol=0.02)
     assert jnp.all(f[radius > 1.9] < 0) and jnp.all(f[(radius > 0.6) & (radius < 1.8)] > 0)
+
+
+def test_gradient_matches_autodiff_after_training_like_perturbation():
+    """The chain-rule gradient equals reverse-mode autodiff of f, with non-trivial tables."""
+    spec = SdfFieldSpec(SPEC.grid, shell_radius=1.9)
+    params = init_sdf_field(jax.random.PRNGKey(4), spec)
+    noise = jax.random.normal(jax.random.PRNGKey(5), params["grid"].shape) * 0.05
+    params = {**params, "grid": params["grid"] + noise}
+    params["sdf"][-1]["w"] = params["sdf"][-1]["w"] * 300.0
+    z = jax.random.uniform(jax.random.PRNGKey(6), (300, 3), minval=-1.9, maxval=1.9)
+    f, feat, grad = sdf_with_gradient(params, spec, z)
+    autodiff = jax.grad(lambda zz: jnp.sum(sdf_and_features(params, spec, zz)[0]))(z)
+    np.testing.assert_allclose(grad, autodiff, rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(f, sdf_and_features(params, spec, z)[0], rtol=1e-5, atol=1e-6)
+    assert float(jnp.max(jnp.abs(grad - grad.mean(0)))) > 0.1  # the grid term is not negligible
