@@ -232,11 +232,12 @@ def _fraction_derivative(corners: dict, fracs: list, axis: int) -> jax.Array:
     """d (interpolated value) / d (fraction along `axis`), `[..., F]`, from the 8 corners.
 
     Corner `c` has weight `prod_b w_b`, `w_b = frac_b` where `c_b = 1` and `1 - frac_b` where
-    `c_b = 0`; along `axis`, `d w / d frac` is +1 or -1. So the derivative is the x-edge
-    differences `(b - a)` interpolated across the other two axes, written here as one signed
-    weighted sum of the corners. That sum is the same number, but its transpose (the table
-    gradient) is then a single product per corner; the transpose of nested lerps of
-    differences made XLA's CPU backward pass about 3x slower.
+    `c_b = 0`, so `d w_axis / d frac_axis` is +1 or -1: the derivative is the 4 edge
+    differences `(b - a)` along `axis`, interpolated across the other two axes. It is written
+    as one signed weighted sum of the corners instead of as lerps of differences: the same
+    number (weighting before subtracting rounds as autodiff does), but its transpose, the
+    table gradient, is then one weight times one cotangent per corner, and XLA's CPU backward
+    pass runs about 3x faster than through nested lerps.
     """
     others = [b for b in range(3) if b != axis]
     total = None
@@ -302,7 +303,8 @@ def encode_with_jacobian(
 
     Both outputs are linear in `tables`, so a loss of them (the eikonal loss of `J^T g`)
     differentiates w.r.t. the tables with an ordinary first-order backward pass: one
-    scatter-add per corner, instead of the second-order pass through `encode`.
+    scatter-add per corner, instead of the second-order pass through `encode`. Autodiff
+    w.r.t. `x` works but gives the Jacobian's in-cell derivatives only (module docstring).
     """
     coords = [_clamp_to_unit(x[..., axis]) for axis in range(3)]
     slopes = [_clamp_slope(x[..., axis]) for axis in range(3)]

@@ -145,9 +145,9 @@ def eikonal_loss(grad_f: jax.Array) -> jax.Array:
 
 @functools.cache
 def autodiff_derivatives(spec: HashGridSpec) -> dict[str, jax.Array]:
-    """Derivatives by autodiff through `encode` at `special_points`, what training uses today:
-    the field's x-gradient `[P, 3]`, its table gradient, the eikonal loss's table gradient (a
-    second derivative) and `jacfwd` of the encoding `[P, L * F, 3]`.
+    """`encode` at `special_points`, and derivatives by autodiff through it, what training uses
+    today: the field's x-gradient `[P, 3]`, its table gradient, and the eikonal loss's table
+    gradient (a second derivative).
 
     Cached, so that the tests reading them compile the second-order pass once per spec.
     """
@@ -157,13 +157,12 @@ def autodiff_derivatives(spec: HashGridSpec) -> dict[str, jax.Array]:
         return encode(t, x, spec) @ head
 
     grad_x = jax.vmap(jax.grad(field, argnums=1), in_axes=(None, 0))
-    jacobian = jax.vmap(jax.jacfwd(lambda p: encode(tables, p, spec)))
     return jax.jit(
         lambda t: {
+            "features": encode(t, points, spec),
             "grad_x": grad_x(t, points),
             "grad_tables": jax.grad(lambda t: jnp.sum(field(t, points)))(t),
             "eikonal": jax.grad(lambda t: eikonal_loss(grad_x(t, points)))(t),
-            "jacobian": jacobian(points),
         }
     )(tables)
 
@@ -171,28 +170,25 @@ def autodiff_derivatives(spec: HashGridSpec) -> dict[str, jax.Array]:
 @functools.cache
 def closed_form_derivatives(spec: HashGridSpec) -> dict[str, jax.Array]:
     """`encode_with_jacobian` at `special_points`: features, Jacobian, the field's x-gradient
-    `J^T head` and the eikonal loss's table gradient through it. Cached like the above."""
+    `J^T head` and, through them, the eikonal loss's table gradient. Cached like the above,
+    and one compile: the first three ride along as the gradient's aux."""
     tables, head, points = random_tables(spec), scalar_head(spec), special_points(spec)
 
-    def grad_x(t):
-        return jnp.einsum("pki,k->pi", encode_with_jacobian(t, points, spec)[1], head)
+    def eikonal(t):
+        features, jacobian = encode_with_jacobian(t, points, spec)
+        grad_x = jnp.einsum("pki,k->pi", jacobian, head)
+        return eikonal_loss(grad_x), {"features": features, "jacobian": jacobian, "grad_x": grad_x}
 
-    features, jacobian = encode_with_jacobian(tables, points, spec)
-    eikonal = jax.jit(jax.grad(lambda t: eikonal_loss(grad_x(t))))(tables)
-    return {
-        "features": features,
-        "jacobian": jacobian,
-        "grad_x": grad_x(tables),
-        "eikonal": eikonal,
-    }
+    grad, values = jax.jit(jax.grad(eikonal, has_aux=True))(tables)
+    return {**values, "eikonal": grad}
 
 
 @SPECS
 def test_gradients_are_finite(spec):
     grads = autodiff_derivatives(spec)
     assert grads["grad_x"].shape == special_points(spec).shape
-    for grad in grads.values():
-        assert jnp.all(jnp.isfinite(grad))
+    for name in ("grad_x", "grad_tables", "eikonal"):
+        assert jnp.all(jnp.isfinite(grads[name]))
     # Clamped coordinates of the outside points have zero gradient.
     assert jnp.all(grads["grad_x"][-len(OUTSIDE) :][CLAMPED] == 0)
 
@@ -261,7 +257,9 @@ def test_init_shape_and_range():
     spec = HashGridSpec()
     tables = init_hash_tables(jax.random.PRNGKey(0), spec)
     assert tables.shape == (sum(spec.table_sizes), 2) and tables.dtype == jnp.float32
-    assert float(jnp.max(jnp.abs(tables))) <= 1e-4 and float(jnp.std(tables)) > 5e-5
+    # numpy: each jnp reduction would compile once, for a test that runs them once.
+    values = np.asarray(tables)
+    assert np.max(np.abs(values)) <= 1e-4 and np.std(values) > 5e-5
     assert feature_dim(spec) == 32
 
 
@@ -293,28 +291,37 @@ def test_jit_and_vmap_match_eager():
         np.testing.assert_allclose(compiled, eager, atol=atol)
 
 
-@SPECS
-def test_encode_with_jacobian_features_are_encode(spec):
-    got = closed_form_derivatives(spec)["features"]
-    np.testing.assert_array_equal(got, encode(random_tables(spec), special_points(spec), spec))
+# encode_with_jacobian is checked on the irregular spec: 3 features, dense and hashed levels,
+# faces at the vertices of every level, the cube's faces and corners (see special_points). Each
+# spec costs seconds of compiling, and the index and clamping code it shares with `encode` is
+# tested on both specs above.
+JACOBIAN_SPEC = ODD_SPEC
 
 
-@SPECS
-def test_jacobian_matches_autodiff(spec):
+def test_encode_with_jacobian_features_are_encode():
+    spec = JACOBIAN_SPEC
     got, expected = closed_form_derivatives(spec), autodiff_derivatives(spec)
-    assert got["jacobian"].shape == (len(special_points(spec)), feature_dim(spec), 3)
+    np.testing.assert_array_equal(got["features"], expected["features"])
+
+
+def test_jacobian_matches_jacfwd_of_encode():
+    spec = JACOBIAN_SPEC
+    tables, points = random_tables(spec), special_points(spec)
+    got = closed_form_derivatives(spec)
+    assert got["jacobian"].shape == (len(points), feature_dim(spec), 3)
+    expected = jax.jit(jax.vmap(jax.jacfwd(lambda p: encode(tables, p, spec))))(points)
     # Entries reach 2 N_max max|t| = 2 N_max. Compiled code may fuse `x * N - floor(x * N)` into
     # an FMA (see test_jit_and_vmap_match_eager), moving a fraction by an ulp of N and an entry
     # by up to ~2 N^2 eps, ~1e-5 N_max here; a wrong weight or scale is off by order N_max.
     atol = 1e-4 * max(spec.resolutions)
-    np.testing.assert_allclose(got["jacobian"], expected["jacobian"], rtol=0, atol=atol)
-    # The field's x-gradient J^T head: what the eikonal loss is built from.
-    np.testing.assert_allclose(got["grad_x"], expected["grad_x"], rtol=1e-5, atol=atol)
+    np.testing.assert_allclose(got["jacobian"], expected, rtol=0, atol=atol)
+    # The field's x-gradient J^T head, what the eikonal loss is built from, is autodiff's.
+    expected_grad_x = autodiff_derivatives(spec)["grad_x"]
+    np.testing.assert_allclose(got["grad_x"], expected_grad_x, rtol=0, atol=atol)
 
 
-@SPECS
-def test_jacobian_is_finite_and_zero_along_clamped_axes(spec):
-    jacobian = closed_form_derivatives(spec)["jacobian"]
+def test_jacobian_is_finite_and_zero_along_clamped_axes():
+    jacobian = closed_form_derivatives(JACOBIAN_SPEC)["jacobian"]
     assert jnp.all(jnp.isfinite(jacobian))
     outside = jacobian[-len(OUTSIDE) :]
     # Every feature's derivative along a clamped axis is exactly 0; the other axes keep theirs.
@@ -322,22 +329,22 @@ def test_jacobian_is_finite_and_zero_along_clamped_axes(spec):
     assert jnp.all(jnp.any(outside != 0, axis=1)[~CLAMPED])
 
 
-@SPECS
-def test_eikonal_table_gradient_matches_second_order_autodiff(spec):
-    got, expected = closed_form_derivatives(spec)["eikonal"], autodiff_derivatives(spec)["eikonal"]
+def test_eikonal_table_gradient_matches_second_order_autodiff():
+    spec = JACOBIAN_SPEC
+    got = closed_form_derivatives(spec)["eikonal"]
+    expected = autodiff_derivatives(spec)["eikonal"]
     scale = float(jnp.max(jnp.abs(expected)))
     assert scale > 0
     np.testing.assert_allclose(got, expected, rtol=0, atol=1e-5 * scale)
 
 
 def test_encode_with_jacobian_under_vmap_and_batch_shapes():
-    spec = POW2_SPEC
-    tables, points = random_tables(spec), special_points(spec)
-    expected = closed_form_derivatives(spec)
-    mapped = jax.vmap(lambda p: encode_with_jacobian(tables, p, spec))(points)
-    np.testing.assert_array_equal(mapped[0], expected["features"])
-    np.testing.assert_array_equal(mapped[1], expected["jacobian"])
-    # Leading axes are batch axes: [..., 3] to [..., L * F] and [..., L * F, 3].
-    batched = encode_with_jacobian(tables, points[:100].reshape(4, 25, 3), spec)
-    np.testing.assert_array_equal(batched[0].reshape(100, -1), expected["features"][:100])
-    np.testing.assert_array_equal(batched[1].reshape(100, -1, 3), expected["jacobian"][:100])
+    spec = JACOBIAN_SPEC
+    tables, expected = random_tables(spec), closed_form_derivatives(spec)
+    # vmap over a [4, 25, 3] batch: each call sees leading axes [25], the whole [4, 25].
+    points = special_points(spec)[:100].reshape(4, 25, 3)
+    features, jacobian = jax.vmap(lambda p: encode_with_jacobian(tables, p, spec))(points)
+    assert features.shape == (4, 25, feature_dim(spec))
+    assert jacobian.shape == (4, 25, feature_dim(spec), 3)
+    np.testing.assert_array_equal(features.reshape(100, -1), expected["features"][:100])
+    np.testing.assert_array_equal(jacobian.reshape(100, -1, 3), expected["jacobian"][:100])
