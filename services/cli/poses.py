@@ -7,7 +7,6 @@ import json
 import os
 from pathlib import Path
 
-from pipeline.colmap_model import read_model
 from pipeline.config import ReconstructionConfig
 from pipeline.ingest import ingest_photos
 from pipeline.pose_alignment import compare_to_reference, read_reference_cameras
@@ -85,17 +84,11 @@ def run_poses(
     summary = result.to_dict()
     summary["downscaled_photos"] = report.resized
     if ground_truth:
-        estimated = {Path(n).stem: c for n, c in _cameras_by_name(out / "sparse").items()}
         summary["ground_truth"] = compare_to_reference(
-            estimated, read_reference_cameras(ground_truth)
+            read_reference_cameras(out / "sparse"), read_reference_cameras(ground_truth)
         )
     (out / "poses.json").write_text(json.dumps(summary, indent=2))
     return summary
-
-
-def _cameras_by_name(model_dir: Path) -> dict:
-    model = read_model(model_dir)
-    return dict(zip(model.names, model.cameras, strict=True))
 
 
 def print_summary(summary: dict, out: Path, as_json: bool) -> None:
