@@ -68,8 +68,8 @@ def init_sdf_field(key, spec: SdfFieldSpec) -> dict:
 
 def sdf_and_features(params: dict, spec: SdfFieldSpec, z: jnp.ndarray):
     """f [...] and the geometry feature [..., bottleneck] (empty for a proposal field)."""
-    grid_input = jnp.clip((z + 2.0) / 4.0, 0.0, 1.0)
-    out = apply_mlp(params["sdf"], encode(params["grid"], grid_input, spec.grid))
+    # The hash grid clamps to [0, 1]^3 itself (per axis, gradient 0 along a clamped axis).
+    out = apply_mlp(params["sdf"], encode(params["grid"], (z + 2.0) / 4.0, spec.grid))
     return _initial_sdf(z, spec) + out[..., 0], out[..., 1:]
 
 
@@ -92,13 +92,11 @@ def sdf_with_gradient(params: dict, spec: SdfFieldSpec, z: jnp.ndarray):
     shape's gradient, instead of reverse-mode autodiff through the grid: the eikonal loss then
     differentiates it w.r.t. the tables with a first-order pass (several times cheaper on CPU).
     """
-    grid_input = jnp.clip((z + 2.0) / 4.0, 0.0, 1.0)
-    encoded, jacobian = encode_with_jacobian(params["grid"], grid_input, spec.grid)
+    encoded, jacobian = encode_with_jacobian(params["grid"], (z + 2.0) / 4.0, spec.grid)
     out, mlp_vjp = jax.vjp(lambda e: apply_mlp(params["sdf"], e), encoded)
     (d_encoded,) = mlp_vjp(jnp.zeros_like(out).at[..., 0].set(1.0))
-    # d grid_input / d z = 1/4 inside the grid; clamping is handled by the Jacobian (0 outside).
-    inside = jnp.all(jnp.abs(z) < 2.0, axis=-1, keepdims=True)
-    grid_grad = 0.25 * jnp.einsum("...k,...ki->...i", d_encoded, jacobian) * inside
+    # The grid input is (z + 2) / 4, hence the 1/4; the Jacobian is 0 along clamped axes.
+    grid_grad = 0.25 * jnp.einsum("...k,...ki->...i", d_encoded, jacobian)
     init_grad = jax.grad(lambda zz: jnp.sum(_initial_sdf(zz, spec)))(z)
     return _initial_sdf(z, spec) + out[..., 0], out[..., 1:], init_grad + grid_grad
 

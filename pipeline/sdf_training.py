@@ -197,7 +197,8 @@ def train_sdf_field(
     step_fn = make_train_step(specs, config, optimizer, mesh)
     sample = _batch_sampler(pixels, config.batch_rays, mesh)
     result = TrainResult(state["params"], specs, resumed_from=resumed)
-    start, window_start = time.perf_counter(), time.perf_counter()
+    start = window_start = time.perf_counter()
+    window_first = resumed  # the step the current reporting window started from
     last = min(config.steps, resumed + stop_after) if stop_after else config.steps
     for step in range(resumed, last):
         key = jax.random.fold_in(root, step)
@@ -205,8 +206,10 @@ def train_sdf_field(
         state, metrics = step_fn(state, batch, jax.random.fold_in(key, 1))
         done = step + 1
         if done % config.log_every == 0 or done == last:
-            report = _report(metrics, done, config, window_start, step - resumed, result)
-            window_start = time.perf_counter()
+            seconds = time.perf_counter() - window_start
+            report = _report(metrics, done, config, (done - window_first) / max(seconds, 1e-9))
+            result.history.append(report)
+            window_start, window_first = time.perf_counter(), done
             if progress:
                 progress(report)
         save_now = done % config.checkpoint_every == 0 or done == last
@@ -240,21 +243,16 @@ def _batch_sampler(pixels: PixelSet, batch_rays: int, mesh) -> Callable:
     return sample_share
 
 
-def _report(metrics, done, config, window_start, steps_this_call, result) -> TrainProgress:
+def _report(metrics, done: int, config: FieldConfig, steps_per_s: float) -> TrainProgress:
     metrics = jax.tree_util.tree_map(data_parallel.host_value, metrics)
-    previous = result.history[-1].step if result.history else done - steps_this_call - 1
-    rays = (done - previous) * config.batch_rays
-    beta = float(annealed_beta(done / config.steps, config.beta_0, config.beta_1[-1]))
-    report = TrainProgress(
+    return TrainProgress(
         step=done,
         steps=config.steps,
         loss=float(metrics["loss"]),
         psnr=float(-10 * np.log10(max(float(metrics["mse"]), 1e-10))),
-        rays_per_s=rays / max(time.perf_counter() - window_start, 1e-9),
-        beta=beta,
+        rays_per_s=steps_per_s * config.batch_rays,
+        beta=float(annealed_beta(done / config.steps, config.beta_0, config.beta_1[-1])),
     )
-    result.history.append(report)
-    return report
 
 
 def render_image(params, specs: FieldSpecs, config: FieldConfig, camera: Camera) -> dict:
