@@ -56,12 +56,35 @@ def _points(origins, dirs, s_edges, render: RenderSpec):
     return contract(x, xp=jnp), t_edges
 
 
-def render_rays(params: dict, specs: FieldSpecs, origins, dirs, betas, key=None) -> dict:
+def resampling_weights(weights, s_edges, anneal):
+    """The proposal weights the next level samples from: `weights ** anneal`, normalised.
+
+    Zip-NeRF's annealing: with `anneal` near 0 at the start of training the next level samples
+    nearly uniformly in s, so surfaces the proposal has not found yet still get samples (and
+    gradients); at `anneal = 1` it samples the proposal's histogram itself. Zero-width bins
+    get no weight.
+    """
+    logits = anneal * jnp.log(weights + 1e-12)
+    logits = jnp.where(s_edges[..., 1:] > s_edges[..., :-1], logits, -jnp.inf)
+    return jax.nn.softmax(logits, axis=-1)
+
+
+def proposal_anneal(progress, slope: float = 10.0):
+    """Schlick's bias curve of the training fraction: 0 at the start, 1 at the end (Zip-NeRF)."""
+    t = jnp.clip(progress, 0.0, 1.0)
+    return slope * t / ((slope - 1.0) * t + 1.0)
+
+
+def render_rays(
+    params: dict, specs: FieldSpecs, origins, dirs, betas, key=None, anneal=1.0
+) -> dict:
     """Render rays; `params` = {"field": ..., "proposals": [...]}, `betas` one per level + final.
 
     With `key=None` the proposal resampling is deterministic (evaluation); with a key it is
-    stratified-jittered (training). Returns rgb, depth, acc, normal [R, 3] (expected unit
-    normal), the histograms for the interlevel loss and the final samples' SDF gradients.
+    stratified-jittered (training). `anneal` flattens the proposal histograms before they are
+    sampled (`resampling_weights`; 1 at evaluation). Returns rgb, depth, acc, normal [R, 3]
+    (expected unit normal), the histograms for the interlevel loss and the final samples' SDF
+    gradients.
     """
     render = specs.render
     num_rays = origins.shape[0]
@@ -82,7 +105,11 @@ def render_rays(params: dict, specs: FieldSpecs, origins, dirs, betas, key=None)
         w_props.append(weights)
         s_edges = jax.lax.stop_gradient(
             stepfun.sample_intervals(
-                keys[level], s_edges, jax.lax.stop_gradient(weights), count, domain=(0.0, 1.0)
+                keys[level],
+                s_edges,
+                resampling_weights(jax.lax.stop_gradient(weights), s_edges, anneal),
+                count,
+                domain=(0.0, 1.0),
             )
         )
     z, t_edges = _points(origins, dirs, s_edges, render)

@@ -30,7 +30,7 @@ from pipeline.hash_encoding import HashGridSpec
 from pipeline.ray_batches import PixelSet, RayBatch, sample_batch
 from pipeline.rays import camera_rays
 from pipeline.sdf_field import SdfFieldSpec, annealed_beta, init_sdf_field, sdf_with_gradient
-from pipeline.sdf_rendering import FieldSpecs, RenderSpec, render_rays
+from pipeline.sdf_rendering import FieldSpecs, RenderSpec, proposal_anneal, render_rays
 
 
 @dataclass(frozen=True)
@@ -126,7 +126,13 @@ def loss_fn(params, specs: FieldSpecs, config: FieldConfig, batch: RayBatch, key
     """Scalar loss and a dict of its parts."""
     k_render, k_points = jax.random.split(key)
     out = render_rays(
-        params, specs, batch.origins, batch.dirs, betas_at(config, progress), k_render
+        params,
+        specs,
+        batch.origins,
+        batch.dirs,
+        betas_at(config, progress),
+        k_render,
+        anneal=proposal_anneal(progress),
     )
     mse = jnp.mean((out["rgb"] - batch.rgb) ** 2)
     grads = out["sdf_grad"].reshape(-1, 3)

@@ -1,6 +1,7 @@
 """A tiny CPU training run: the loss falls, a killed run resumes to the same parameters."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -9,22 +10,24 @@ from pipeline.checkpoints import DirectorySink
 from pipeline.config import preset
 from pipeline.ray_batches import pixel_set, sample_batch
 from pipeline.rays import camera_rays
+from pipeline.sdf_field import sdf_and_features
 from pipeline.sdf_training import build_specs, init_params, psnr, render_image, train_sdf_field
 
 
-def sphere_scene(count=6, size=24):
-    """Analytic images of a shaded sphere of radius 0.5 on white: quick ground truth."""
+def sphere_scene(count=6, size=24, radius=0.5, centre=(0.0, 0.0, 0.0)):
+    """Analytic images of a shaded sphere on white: quick ground truth."""
     images, cameras = [], []
     for k in range(count):
         a = 2 * np.pi * k / count
         eye = [2.5 * np.cos(a), 2.5 * np.sin(a), 0.8]
         cam = Camera(size, size, size / 2, size / 2, size, size, look_at(eye, [0, 0, 0]))
         o, d = camera_rays(cam)
+        o = o - np.asarray(centre)
         b = np.sum(o * d, -1)
-        disc = b**2 - (np.sum(o * o, -1) - 0.25)
+        disc = b**2 - (np.sum(o * o, -1) - radius**2)
         hit = disc > 0
         t = -b - np.sqrt(np.maximum(disc, 0))
-        normal = (o + t[..., None] * d) / 0.5
+        normal = (o + t[..., None] * d) / radius
         shade = 0.3 + 0.7 * np.clip(normal @ np.array([0.3, 0.5, 0.8]), 0, 1)
         image = np.where(hit[..., None], shade[..., None] * np.array([0.9, 0.4, 0.2]), 1.0)
         images.append(image.astype(np.float32))
@@ -78,3 +81,18 @@ def test_training_fits_and_resume_is_exact(tiny_config, tmp_path):
     )
     for a, b in leaves:
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+
+
+def test_the_surface_moves_to_where_the_photos_put_it():
+    """Starting from the ball |x| = 0.5, the zero level set ends near an off-centre sphere of
+    radius 0.8: the photometric loss moves geometry, not only colour."""
+    radius, centre = 0.8, np.array([0.2, 0.0, 0.0])
+    images, cameras = sphere_scene(count=12, size=32, radius=radius, centre=centre)
+    config = preset("tiny").field.model_copy(update={"steps": 400, "far": 6.0, "log_every": 400})
+    result = train_sdf_field(pixel_set(images, cameras), config, (1.0, 1.0, 1.0))
+    directions = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1]], float)
+    r = np.linspace(0.0, 1.5, 601)
+    points = centre + r[None, :, None] * directions[:, None, :]
+    f, _ = sdf_and_features(result.params["field"], result.specs.field, jnp.asarray(points))
+    crossing = r[np.argmax(np.asarray(f) > 0, axis=1)]
+    np.testing.assert_allclose(crossing, radius, atol=0.08)
