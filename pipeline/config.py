@@ -80,6 +80,11 @@ class FieldConfig(StrictModel):
     lr_final: float = Field(1e-4, gt=0)
     warmup_steps: int = Field(500, ge=0)
     grad_clip: float = Field(1.0, gt=0, description="global gradient-norm clip")
+    adam_eps: float = Field(
+        1e-15,
+        gt=0,
+        description="Adam's epsilon; 1e-15 as Instant-NGP, so rarely touched hash entries move",
+    )
     grid: HashGridConfig = HashGridConfig()
     proposal_grid: HashGridConfig = HashGridConfig(
         levels=8, log2_table_size=16, features=2, min_resolution=16, max_resolution=256

@@ -56,15 +56,20 @@ def _points(origins, dirs, s_edges, render: RenderSpec):
     return contract(x, xp=jnp), t_edges
 
 
+RESAMPLE_PADDING = 1e-4
+
+
 def resampling_weights(weights, s_edges, anneal):
     """The proposal weights the next level samples from: `weights ** anneal`, normalised.
 
     Zip-NeRF's annealing: with `anneal` near 0 at the start of training the next level samples
     nearly uniformly in s, so surfaces the proposal has not found yet still get samples (and
     gradients); at `anneal = 1` it samples the proposal's histogram itself. Zero-width bins
-    get no weight.
+    get no weight. Every bin's weight is padded by `RESAMPLE_PADDING` (mip-NeRF 360's resample
+    padding) before the log: weights near 0 then all count alike, instead of their rounding
+    errors (which differ with how the batch is split over devices) being amplified by the log.
     """
-    logits = anneal * jnp.log(weights + 1e-12)
+    logits = anneal * jnp.log(weights + RESAMPLE_PADDING)
     logits = jnp.where(s_edges[..., 1:] > s_edges[..., :-1], logits, -jnp.inf)
     return jax.nn.softmax(logits, axis=-1)
 

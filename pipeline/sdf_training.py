@@ -111,10 +111,9 @@ def learning_rate(config: FieldConfig) -> optax.Schedule:
 
 
 def make_optimizer(config: FieldConfig) -> optax.GradientTransformation:
-    # eps 1e-15 as Instant-NGP: hash entries that are rarely touched still move.
     return optax.chain(
         optax.clip_by_global_norm(config.grad_clip),
-        optax.adam(learning_rate(config), b1=0.9, b2=0.99, eps=1e-15),
+        optax.adam(learning_rate(config), b1=0.9, b2=0.99, eps=config.adam_eps),
     )
 
 

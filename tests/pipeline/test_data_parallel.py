@@ -24,6 +24,9 @@ def small_config():
             "final_samples": 8,
             "beta_1": (0.01, 0.005),
             "eikonal_points": 0,
+            # With eps 1e-15 Adam's first steps are lr * sign(g) even for hash entries whose
+            # gradient is rounding noise, whose sign depends on how the batch was split.
+            "adam_eps": 1e-8,
         }
     )
 
