@@ -8,6 +8,7 @@ import pytest
 from pipeline.cameras import Camera, look_at
 from pipeline.checkpoints import DirectorySink
 from pipeline.config import preset
+from pipeline.contraction import contract
 from pipeline.ray_batches import pixel_set, sample_batch
 from pipeline.rays import camera_rays
 from pipeline.sdf_field import sdf_and_features
@@ -93,6 +94,7 @@ def test_the_surface_moves_to_where_the_photos_put_it():
     directions = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1]], float)
     r = np.linspace(0.0, 1.5, 601)
     points = centre + r[None, :, None] * directions[:, None, :]
-    f, _ = sdf_and_features(result.params["field"], result.specs.field, jnp.asarray(points))
+    z = contract(jnp.asarray(points, jnp.float32), xp=jnp)  # the field lives in contracted space
+    f, _ = sdf_and_features(result.params["field"], result.specs.field, z)
     crossing = r[np.argmax(np.asarray(f) > 0, axis=1)]
     np.testing.assert_allclose(crossing, radius, atol=0.08)
