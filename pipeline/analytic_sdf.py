@@ -1,0 +1,35 @@
+"""Exact signed distances of simple solids (negative inside), for tests and benchmarks.
+
+Each is a small picklable callable: points [n, 3] float32 -> distances [n] float32, so a Ray
+task can take it as an argument.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Sphere:
+    centre: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    radius: float = 1.0
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        d = np.asarray(points, np.float32) - np.asarray(self.centre, np.float32)
+        return (np.sqrt(np.einsum("ni,ni->n", d, d)) - np.float32(self.radius)).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class Torus:
+    """A ring of tube radius `minor` around a circle of radius `major` in the xy-plane."""
+
+    centre: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    major: float = 1.0
+    minor: float = 0.3
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        d = np.asarray(points, np.float32) - np.asarray(self.centre, np.float32)
+        ring = np.hypot(d[:, 0], d[:, 1]) - np.float32(self.major)
+        return (np.hypot(ring, d[:, 2]) - np.float32(self.minor)).astype(np.float32)
