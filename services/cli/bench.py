@@ -4,48 +4,91 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable
 
 from rich.table import Table
 
 from services.cli.console import out_console
 from services.cli.options import add_config_options, config_from_args
 
-BENCHES = ("field",)
+
+def _field(args: argparse.Namespace) -> dict:
+    from workers.field_benchmark import benchmark_field
+
+    return benchmark_field(config_from_args(args).field, steps=args.steps)
+
+
+def _mesh(args: argparse.Namespace) -> dict:
+    from workers.mesh_benchmark import benchmark_mesh
+
+    return benchmark_mesh(resolutions=args.resolutions)
+
+
+def _fusion(args: argparse.Namespace) -> dict:
+    from workers.fusion_benchmark import benchmark_fusion
+
+    return benchmark_fusion()
+
+
+# The workers/ modules load only when their benchmark runs: some import JAX.
+BENCHES: dict[str, Callable[[argparse.Namespace], dict]] = {
+    "field": _field,
+    "mesh": _mesh,
+}
+
+DESCRIPTION = """\
+Run a benchmark and print its rows and ratios (one JSON object with --json).
+  field   training throughput (rays/s, samples/s) of the field's jitted step on one process,
+          two processes joined over gloo and two local devices, with the scaling efficiency of
+          each; the preset's field configuration sets the model and batch size.
+  mesh    block marching cubes of an analytic SDF on 2 Ray workers against skimage's marching
+          cubes of the dense grid: seconds and peak RSS per resolution (--resolutions).
+  fusion  50 depth maps (640x480) fused into one truncated signed-distance grid by Kiln and by
+          Open3D: seconds, and the Chamfer distance between the two meshes in voxels.
+"""
 
 
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
         "bench",
         help="run a benchmark (JSON with --json)",
-        description="Run a benchmark and print its rows and ratios. `field`: training "
-        "throughput (rays/s, samples/s) of the field's jitted step on one process, on two "
-        "processes joined over gloo, and on two local devices, with the scaling efficiency of "
-        "each; the preset's field configuration sets the model and batch size.",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("name", choices=BENCHES, help="which benchmark")
-    parser.add_argument("--steps", type=int, default=6, help="steps per case (first compiles)")
+    parser.add_argument("name", choices=tuple(BENCHES), help="which benchmark")
+    parser.add_argument("--steps", type=int, default=6, help="field: steps per case (first compiles)")
+    parser.add_argument(
+        "--resolutions",
+        type=int,
+        nargs="+",
+        default=[256, 512, 1024, 2048],
+        metavar="R",
+        help="mesh: grid resolutions (default 256 512 1024 2048; the dense peer runs up to 512)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     add_config_options(parser, default_preset="preview")
     parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from workers.field_benchmark import benchmark_field
-
-    result = benchmark_field(config_from_args(args).field, steps=args.steps)
+    result = BENCHES[args.name](args)
     if args.json:
         print(json.dumps(result))
         return 0
+    print_result(result)
+    return 0
+
+
+def print_result(result: dict) -> None:
     table = Table(title=f"kiln bench {result['bench']}", title_justify="left")
-    columns = [k for k in result["rows"][0] if k not in ("impl",)]
+    columns = list(dict.fromkeys(k for row in result["rows"] for k in row))
     for column in columns:
         table.add_column(column)
     for row in result["rows"]:
-        table.add_row(*(_cell(row[c]) for c in columns))
+        table.add_row(*(_cell(row.get(c, "")) for c in columns))
     out_console.print(table)
     for name, value in result["ratios"].items():
         out_console.print(f"{name}: {value:.3f}")
-    return 0
 
 
 def _cell(value) -> str:
