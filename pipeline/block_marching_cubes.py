@@ -61,18 +61,25 @@ def march_block(
     origin: tuple[int, int, int],
     level: float,
     valid: np.ndarray | None = None,
+    cells: np.ndarray | None = None,
 ) -> BlockMesh:
     """Marching cubes (Lewiner) of one block at iso-value `level`.
 
     values: [n0, n1, n2] grid-point values, n >= 2 on every axis.
     origin: global grid index of values[0, 0, 0].
     valid: optional [n0, n1, n2] bool; cells touching an invalid point make no triangles
-      (for unobserved TSDF voxels, or grid points outside the visibility mask).
+      (unobserved TSDF voxels).
+    cells: optional [n0-1, n1-1, n2-1] bool, the cells to mesh (the visibility mask and its
+      region growing); combined with `valid` when both are given.
     """
     values = np.asarray(values, np.float32)
     # A value exactly at the level would put vertices on grid points, shared by several edges.
     values = np.where(values == level, np.nextafter(np.float32(level), np.float32(np.inf)), values)
     mask = None if valid is None else cell_mask(np.asarray(valid, bool))
+    if cells is not None:
+        shifted = np.zeros(values.shape, bool)
+        shifted[1:, 1:, 1:] = cells
+        mask = shifted if mask is None else mask & shifted
     if mask is not None and not mask.any():
         return BlockMesh.empty()
     if not (values.min() < level < values.max()):

@@ -129,6 +129,28 @@ class FieldConfig(StrictModel):
         return self
 
 
+class MeshConfig(StrictModel):
+    """Baking the field into a mesh: the grid, the visibility mask, region growing."""
+
+    resolution: int = Field(1024, ge=16, le=16384, description="grid points per axis in [-2, 2]^3")
+    block_cells: int = Field(64, ge=8, le=256, description="cells per block edge")
+    sub_cells: int = Field(8, ge=2, le=64, description="cells per sub-block edge (skipping)")
+    lipschitz: float = Field(
+        2.0, ge=1.0, description="bound on |grad f| that decides which (sub-)blocks to skip"
+    )
+    iso_level: float = Field(0.001, description="the SDF's iso-value for marching cubes")
+    visibility_threshold: float = Field(
+        0.005,
+        gt=0.0,
+        lt=1.0,
+        description="a cell is seen if a training ray's weight there exceeds this",
+    )
+    visibility_stride: int = Field(
+        1, ge=1, description="every Nth pixel per axis of each training view renders the mask"
+    )
+    region_growing_iterations: int = Field(32, ge=0, le=256)
+
+
 class ReconstructionConfig(StrictModel):
     """Everything a reconstruction job needs; `preset` records which preset it came from."""
 
@@ -139,6 +161,7 @@ class ReconstructionConfig(StrictModel):
     poses: PosesConfig = PosesConfig()
     data: DataConfig = DataConfig()
     field: FieldConfig = FieldConfig()
+    mesh: MeshConfig = MeshConfig()
 
 
 # Each preset is a set of overrides on the base config (design.md, "Presets").
@@ -159,6 +182,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "eikonal_points": 256,
             "log_every": 50,
         },
+        "mesh": {"resolution": 128, "block_cells": 32, "visibility_stride": 2},
     },
     "preview": {
         "ingest": {"max_image_size": 800},
@@ -174,11 +198,13 @@ PRESETS: dict[str, dict[str, Any]] = {
             "final_samples": 32,
             "beta_1": (0.01, 0.003),
         },
+        "mesh": {"resolution": 512},
     },
     "standard": {},
     "paper": {
         "ingest": {"max_image_size": 1920},
         "poses": {"max_num_features": 16384},
+        "mesh": {"resolution": 2048},
     },
 }
 
