@@ -1,0 +1,321 @@
+"""The job driver on a real local Ray: a tiny BakedSDF job end to end, resume, failures, retries.
+
+The end-to-end job trains on a small masked sphere (RGBA images and a transforms.json), whose
+field learns quickly enough at `tiny` for held-out PSNR to mean something. Its field stage is
+interrupted once by a TransientError after its first checkpoint: Ray retries the task, and the
+retry resumes from that checkpoint.
+"""
+
+import functools
+import hashlib
+import math
+import os
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import ray
+import ray.cloudpickle
+from PIL import Image
+
+from pipeline.cameras import Camera, look_at
+from pipeline.config import resolve
+from pipeline.dataset import load_dataset
+from pipeline.errors import TransientError
+from pipeline.nerf_transforms import write_transforms
+from pipeline.rays import camera_rays
+from pipeline.sdf_training import psnr
+from workers import stage_manifest
+from workers.directory_store import DirectoryStore
+from workers.job_driver import run_job, upload_source
+from workers.stage_graph import METHODS
+from workers.stages import field
+from workers.stages.base import Stage
+
+# Ray workers cannot import this test module: send its functions by value.
+ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+
+JOB = "sphere"
+BUILT = ("ingest", "poses", "field")
+NOT_BUILT = ("grid", "mesh", "simplify", "appearance", "export", "evaluate")
+# On `tiny`; tests/services/test_cli_reconstruct.py uses the same, so the two share compilations.
+SETTINGS = [
+    "data.downscale=1",
+    "data.holdout_every=12",  # view 0 held out
+    "field.steps=150",
+    "field.batch_rays=256",
+    "field.checkpoint_every=50",
+    "field.log_every=50",
+]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def local_ray(tmp_path_factory):
+    start_local_ray(tmp_path_factory)
+    yield
+    ray.shutdown()
+
+
+def start_local_ray(tmp_path_factory) -> None:
+    """Ray on 2 CPUs, its workers with a JAX compilation cache shared by the test session (a
+    retried field task, and the CLI test's field, reuse compilations made before)."""
+    cache = tmp_path_factory.getbasetemp() / "jax-cache"
+    cache.mkdir(exist_ok=True)
+    with pytest.MonkeyPatch.context() as env:
+        env.setenv("JAX_COMPILATION_CACHE_DIR", str(cache))
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+
+
+def write_sphere_dataset(folder: Path, views: int = 12, size: int = 40) -> Path:
+    """RGBA images of a shaded orange sphere (radius 0.5) on transparency, and their cameras."""
+    (folder / "images").mkdir(parents=True)
+    cameras = []
+    for k in range(views):
+        angle = 2 * np.pi * k / views
+        eye = [2.5 * np.cos(angle), 2.5 * np.sin(angle), 0.6 + 0.4 * np.sin(3 * angle)]
+        camera = Camera(size, size, size / 2, size / 2, size, size, look_at(eye, [0, 0, 0]))
+        origins, dirs = camera_rays(camera)
+        b = np.sum(origins * dirs, -1)
+        disc = b**2 - (np.sum(origins * origins, -1) - 0.25)
+        hit = disc > 0
+        normal = (origins + (-b - np.sqrt(np.maximum(disc, 0)))[..., None] * dirs) / 0.5
+        shade = 0.3 + 0.7 * np.clip(normal @ np.array([0.3, 0.5, 0.8]), 0, 1)
+        rgb = shade[..., None] * np.array([0.9, 0.4, 0.2])
+        rgba = np.concatenate([rgb, hit[..., None]], axis=-1)
+        Image.fromarray(np.round(rgba * 255).astype(np.uint8), "RGBA").save(
+            folder / "images" / f"view_{k:02d}.png"
+        )
+        cameras.append(camera)
+    names = [f"images/view_{k:02d}.png" for k in range(views)]
+    write_transforms(folder / "transforms.json", cameras, names)
+    return folder
+
+
+def interrupted_once(marker: Path, store, job_id, config, progress):
+    """The field stage, failing once with a TransientError at its step-100 report (after the
+    step-50 checkpoint, before the step-100 one)."""
+
+    def watch(fraction, message):
+        progress(fraction, message)
+        if message.startswith("step 100/") and not marker.exists():
+            marker.touch()
+            raise TransientError("simulated: lost the connection to the store")
+
+    return field.run(store, job_id, config, watch)
+
+
+def with_stage(method: str, name: str, run) -> tuple[Stage, ...]:
+    return tuple(replace(s, run=run) if s.name == name else s for s in METHODS[method])
+
+
+def statuses(result) -> dict[str, str]:
+    return {row["stage"]: row["status"] for row in result.timings["stages"]}
+
+
+@pytest.fixture(scope="module")
+def job(tmp_path_factory):
+    root = tmp_path_factory.mktemp("driver")
+    dataset = write_sphere_dataset(root / "sphere")
+    store = DirectoryStore(root / "store")
+    config = resolve("tiny", assignments=SETTINGS)
+    upload_source(store, JOB, dataset)
+    events = []
+    stages = with_stage("bakedsdf", "field", functools.partial(interrupted_once, root / "marker"))
+    result = run_job(store.url, JOB, config, events.append, stages=stages)
+    return {
+        "store": store,
+        "config": config,
+        "dataset": dataset,
+        "result": result,
+        "events": events,
+    }
+
+
+def job_file(store, relative) -> Path:
+    return store.root / "jobs" / JOB / relative
+
+
+def test_job_runs_the_built_stages_and_lists_the_rest(job):
+    result = job["result"]
+    assert result.status == "incomplete" and result.error is None
+    assert statuses(result) == {
+        **dict.fromkeys(BUILT, "ran"),
+        **dict.fromkeys(NOT_BUILT, "not built"),
+    }
+    assert result.not_built == NOT_BUILT
+    assert (
+        "export/scene.glb.gz" in result.not_produced
+        and "report/metrics.json" in result.not_produced
+    )
+    assert result.figures["poses"]["source"] == "transforms.json"
+
+
+def test_artifact_layout_and_checksums(job):
+    store = job["store"]
+    for relative in (
+        "upload/transforms.json",
+        "input/transforms.json",
+        "input/images/view_03.png",
+        "poses/poses.json",
+        "field/params.npz",
+        "field/field.json",
+        "field/heldout/images_view_00.png",
+        "report/timings.json",
+        "report/log.txt",
+        "report/config.json",
+    ):
+        assert job_file(store, relative).is_file(), relative
+    for folder in ("upload", "input", "poses", "field"):
+        manifest = stage_manifest.read_manifest(store, JOB, folder)
+        assert manifest["outputs"], folder
+        for key, meta in manifest["outputs"].items():
+            data = job_file(store, key).read_bytes()
+            assert meta == {"sha256": hashlib.sha256(data).hexdigest(), "size": len(data)}
+    assert not store.list(stage_manifest.job_key(JOB, "field/checkpoints/"))  # scratch removed
+
+
+def test_time_table(job):
+    result = job["result"]
+    assert stage_manifest.read_manifest(job["store"], JOB, "field")["timings"]["retries"] == 1
+    assert (
+        job["store"].get_json(stage_manifest.job_key(JOB, "report/timings.json")) == result.timings
+    )
+    rows = {row["stage"]: row for row in result.timings["stages"]}
+    assert list(rows) == [*BUILT, *NOT_BUILT]
+    assert math.isclose(sum(rows[s]["share"] for s in BUILT), 1.0)
+    for name in BUILT:
+        row = rows[name]
+        assert row["wall_s"] > 0 and row["cpu_s"] >= 0 and row["gpu_s"] == 0.0
+        assert row["tasks"] == 1 and row["peak_rss_bytes"] > 50 << 20
+    assert rows["field"]["retries"] == 1 and rows["ingest"]["retries"] == 0
+    assert rows["field"]["reference_hours"] == pytest.approx(9.5)
+    assert rows["mesh"]["wall_s"] is None and rows["mesh"]["reference_hours"] == 20.7
+    assert rows["poses"]["note"] == "cameras from transforms.json"
+    assert result.timings["total"]["reference_hours"] == 60.1
+
+
+def test_heldout_psnr_beats_a_constant_grey_image(job):
+    figures = job["result"].figures["field"]
+    dataset = load_dataset(job["dataset"], job["config"].data)
+    grey = np.mean(
+        [psnr(np.full_like(dataset.images[i], 0.5), dataset.images[i]) for i in dataset.test]
+    )
+    assert figures["heldout_views"] == 1 and math.isfinite(figures["heldout_psnr"])
+    assert figures["heldout_psnr"] > grey + 6.0, (figures["heldout_psnr"], grey)
+
+
+def test_transient_error_is_retried_and_the_field_resumes_from_its_checkpoint(job):
+    assert job["result"].figures["field"]["resumed_from"] == 50
+    log = job_file(job["store"], "report/log.txt").read_text()
+    assert "attempt 2 (retry)" in log and "simulated: lost the connection" not in log
+
+
+def test_progress_reaches_the_caller(job):
+    field_events = [e for e in job["events"] if e.stage == "field"]
+    fractions = [e.fraction for e in field_events if e.status == "running"]
+    assert any(0 < f < 1 for f in fractions) and field_events[-1].status == "ran"
+    assert any(e.message.startswith("step 150/150") for e in field_events)
+    assert {e.status for e in job["events"] if e.stage == "mesh"} == {"not built"}
+
+
+def test_second_run_skips_complete_stages(job):
+    again = run_job(job["store"].url, JOB, job["config"])
+    assert statuses(again) == {
+        **dict.fromkeys(BUILT, "cached"),
+        **dict.fromkeys(NOT_BUILT, "not built"),
+    }
+    first = {row["stage"]: row["wall_s"] for row in job["result"].timings["stages"]}
+    assert {row["stage"]: row["wall_s"] for row in again.timings["stages"]} == first
+    assert again.figures == job["result"].figures
+
+
+def test_a_corrupted_output_reruns_its_stage_only(job):
+    store = job["store"]
+    image = job_file(store, "input/images/view_03.png")
+    original = image.read_bytes()
+    image.write_bytes(b"corrupt")
+    again = run_job(store.url, JOB, job["config"])
+    assert statuses(again)["ingest"] == "ran"
+    assert statuses(again)["poses"] == statuses(again)["field"] == "cached"  # same outputs again
+    assert image.read_bytes() == original
+    log = job_file(store, "report/log.txt").read_text()
+    assert "input/images/view_03.png does not match its checksum" in log
+
+
+def test_bog_reuses_ingest_and_poses_and_lists_its_field_as_not_built(job):
+    config = job["config"].model_copy(update={"method": "bog"})
+    result = run_job(job["store"].url, JOB, config)
+    assert result.status == "incomplete"
+    assert statuses(result)["poses"] == "cached"
+    assert statuses(result)["proposal"] == statuses(result)["field"] == "not built"
+
+
+def write_photos(folder: Path, count: int) -> Path:
+    folder.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for k in range(count):
+        pixels = rng.integers(0, 255, size=(48, 64, 3), dtype=np.uint8)
+        Image.fromarray(pixels).save(folder / f"photo_{k}.jpg")
+    return folder
+
+
+def test_photos_go_through_ingest_and_colmap(tmp_path):
+    from pipeline.sample_scene import write_sample
+
+    write_sample(tmp_path / "sample", views=24, width=320, height=240, supersample=1)
+    store = DirectoryStore(tmp_path / "store")
+    upload_source(store, "photos", tmp_path / "sample" / "images")
+    result = run_job(store.url, "photos", resolve("tiny"), stages=METHODS["bakedsdf"][:2])
+    assert result.status == "succeeded", result.error
+    poses = result.figures["poses"]
+    assert poses["source"] == "colmap" and poses["num_images"] == 24
+    assert poses["num_registered"] >= 12
+    job = store.root / "jobs" / "photos"
+    assert len(list((job / "input").glob("*.jpg"))) == 24
+    assert (job / "poses" / "sparse" / "cameras.bin").is_file()
+    assert (job / "poses" / "colmap.log").stat().st_size > 0
+    assert result.figures["ingest"] == {"source": "photos", "photos": 24, "downscaled": 0}
+
+
+def test_user_error_fails_its_stage_at_once(tmp_path):
+    store = DirectoryStore(tmp_path / "store")
+    upload_source(store, "two", write_photos(tmp_path / "two", 2))
+    result = run_job(store.url, "two", resolve("tiny"))
+    assert result.status == "failed" and result.failed_stage == "ingest"
+    assert result.error_kind == "input" and "only 2 photo(s)" in result.error
+    assert statuses(result) == {
+        "ingest": "failed",
+        "poses": "not run",
+        "field": "not run",
+        **dict.fromkeys(NOT_BUILT, "not built"),
+    }
+    log = (store.root / "jobs" / "two" / "report" / "log.txt").read_text()
+    assert "attempt 2" not in log and "failed (input): only 2 photo(s)" in log
+
+
+def fail_once(marker: Path, how: str, store, job_id, config, progress):
+    """A stand-in stage: the first call fails (`transient`: TransientError; `crash`: the worker
+    process dies), later calls succeed."""
+    if not marker.exists():
+        marker.touch()
+        if how == "crash":
+            os._exit(1)
+        raise TransientError("simulated")
+    store.put_bytes(stage_manifest.job_key(job_id, "flaky/out.txt"), b"ok")
+    return {"attempted": how}
+
+
+@pytest.mark.parametrize("how", ["transient", "crash"])
+def test_transient_errors_and_lost_workers_cost_a_retry(tmp_path, how):
+    store = DirectoryStore(tmp_path / "store")
+    upload_source(store, "flaky", write_photos(tmp_path / "photos", 3))
+    stage = Stage(
+        "flaky", functools.partial(fail_once, tmp_path / "marker", how), needs=("upload",)
+    )
+    result = run_job(store.url, "flaky", resolve("tiny"), stages=[stage])
+    assert result.status == "succeeded"
+    row = result.timings["stages"][0]
+    assert row["status"] == "ran" and row["retries"] == 1 and row["tasks"] == 1
+    assert (store.root / "jobs" / "flaky" / "flaky" / "out.txt").read_bytes() == b"ok"

@@ -1,0 +1,427 @@
+"""The job driver: a method's stage graph run on Ray, one task per stage.
+
+`run_job(store_url, job_id, config, on_progress)` walks the method's graph
+(workers/stage_graph.py): a stage whose `done.json` shows it complete for the same config,
+stage version and upstream outputs is `cached`; a built stage whose needs are met runs as a Ray
+task (`stage_task`) with the resources it declares; a stage that is not built yet, and every
+stage after one, is listed and not run. The job stops at the first failing stage. At the end
+the driver writes under `jobs/<job_id>/report/`: `timings.json` (workers/stage_timings.py),
+`log.txt` (the job's log: every progress message and decision, with the seconds since the
+run's start; each run appends to it) and `config.json`.
+
+Tasks send progress to a `ProgressLog` actor, at most twice a second per stage; the driver
+drains it while it waits and hands each message to `on_progress`. Retries: Ray retries a task
+whose worker died (`max_retries`) and one that raised `TransientError` (`retry_exceptions`);
+an `InputError` (the user's to fix) or any other error fails the job at once, naming the stage.
+
+Ray: an already connected Ray is used as it is; otherwise `ray.init()` joins the cluster at
+`RAY_ADDRESS` if set, else starts a local Ray, and shuts it down at the end.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any
+
+import ray
+
+from pipeline.config import ReconstructionConfig
+from pipeline.errors import ArtifactNotFound, InputError, TransientError
+from workers import stage_manifest, stage_timings
+from workers.artifact_store import open_store
+from workers.stage_graph import PRODUCTS, method_stages
+from workers.stage_manifest import SCRATCH, job_key
+from workers.stages.base import Stage
+from workers.stages.ingest import upload_source
+
+__all__ = ["JobResult", "ProgressEvent", "run_job", "stage_task", "upload_source"]
+
+MAX_RETRIES = 3
+PROGRESS_INTERVAL_S = 0.5
+_POLL_S = 0.25
+
+
+@dataclass(frozen=True)
+class ProgressEvent:
+    """One message for the caller: `status` is "running" while a stage runs, then its row
+    status ("ran", "cached", "failed", "not run", "blocked", "not built")."""
+
+    stage: str
+    status: str
+    fraction: float
+    message: str = ""
+
+
+@dataclass(frozen=True)
+class JobResult:
+    """How a job ended.
+
+    status: "succeeded" (every stage of the method ran or was cached), "incomplete" (every
+        built stage did; `not_built` lists the rest), or "failed" (`failed_stage`, `error`).
+    error_kind: "input" (the user's to fix), "transient" (retries ran out), or "internal".
+    """
+
+    job_id: str
+    status: str
+    timings: dict[str, Any]
+    figures: dict[str, dict[str, Any]]
+    not_built: tuple[str, ...] = ()
+    not_produced: tuple[str, ...] = ()
+    failed_stage: str | None = None
+    error: str | None = None
+    error_kind: str | None = None
+
+
+@ray.remote(num_cpus=0)
+class ProgressLog:
+    """Collects the job's progress messages and counts each stage's attempts."""
+
+    def __init__(self):
+        self._events: list[tuple[float, str, float, str]] = []
+        self._attempts: dict[str, int] = {}
+
+    def started(self, stage: str) -> int:
+        """Record a new attempt at `stage`; returns its number (1 for the first)."""
+        self._attempts[stage] = self._attempts.get(stage, 0) + 1
+        attempt = self._attempts[stage]
+        self.report(stage, 0.0, "started" if attempt == 1 else f"attempt {attempt} (retry)")
+        return attempt
+
+    def report(self, stage: str, fraction: float, message: str) -> None:
+        self._events.append((time.time(), stage, fraction, message))
+
+    def drain(self) -> list[tuple[float, str, float, str]]:
+        events, self._events = self._events, []
+        return events
+
+
+class Throttle:
+    """A progress callback that forwards at most one message per `interval_s` (and always the
+    first and the last, fraction 1)."""
+
+    def __init__(self, send: Callable[[float, str], None], interval_s: float = PROGRESS_INTERVAL_S):
+        self._send, self._interval, self._last = send, interval_s, float("-inf")
+
+    def __call__(self, fraction: float, message: str = "") -> None:
+        now = time.monotonic()
+        if fraction >= 1.0 or now - self._last >= self._interval:
+            self._last = now
+            self._send(float(fraction), message)
+
+
+# Stage tasks run in a fresh worker each (max_calls=1): peak memory is then the stage's own,
+# and memory JAX or COLMAP held goes back when the stage ends.
+@ray.remote(max_retries=MAX_RETRIES, retry_exceptions=[TransientError], max_calls=1)
+def stage_task(
+    stage: Stage,
+    store_url: str,
+    job_id: str,
+    config: ReconstructionConfig,
+    upstream: dict[str, str],
+    log: Any,
+) -> dict[str, Any]:
+    """Run one stage and write its `done.json`; returns the manifest."""
+    attempt = ray.get(log.started.remote(stage.name))
+    store = open_store(store_url)
+    digest = stage_manifest.config_hash(config, stage.config_sections)
+    owner = {"version": stage.version, "config_hash": digest, "upstream": upstream}
+    _prepare_folder(store, job_id, stage, owner)
+    progress = Throttle(lambda fraction, message: log.report.remote(stage.name, fraction, message))
+    gpus = float(ray.get_runtime_context().get_assigned_resources().get("GPU", 0.0))
+    with stage_timings.task_meter(gpus) as timings:
+        figures = stage.run(store, job_id, config, progress)
+    timings.update(tasks=1, retries=attempt - 1)
+    manifest = stage_manifest.build_manifest(
+        store,
+        job_id,
+        stage.name,
+        stage.folder,
+        version=stage.version,
+        config_digest=digest,
+        upstream=upstream,
+        figures=figures,
+        timings=timings,
+    )
+    stage_manifest.write_manifest(store, stage.folder, manifest)
+    store.delete_prefix(job_key(job_id, f"{stage.folder}/{SCRATCH}"))
+    return manifest
+
+
+def _prepare_folder(store, job_id: str, stage: Stage, owner: dict[str, Any]) -> None:
+    """Empty the stage's folder; keep its scratch state only if the same stage version, config
+    and inputs made it (a checkpoint of another config must not be resumed from)."""
+    stage_manifest.clear_stage(store, job_id, stage.folder)
+    owner_key = job_key(job_id, f"{stage.folder}/{SCRATCH}owner.json")
+    if store.exists(owner_key) and store.get_json(owner_key) == owner:
+        return
+    store.delete_prefix(job_key(job_id, f"{stage.folder}/{SCRATCH}"))
+    store.put_json(owner_key, owner)
+
+
+def connect_ray() -> bool:
+    """Connect to Ray unless already connected; True if this call connected (see module doc)."""
+    if ray.is_initialized():
+        return False
+    if os.environ.get("RAY_ADDRESS"):
+        ray.init(log_to_driver=False)
+    else:
+        ray.init(include_dashboard=False, log_to_driver=False)
+    return True
+
+
+def run_job(
+    store_url: str,
+    job_id: str,
+    config: ReconstructionConfig,
+    on_progress: Callable[[ProgressEvent], None] | None = None,
+    *,
+    stages: Sequence[Stage] | None = None,
+) -> JobResult:
+    """Run the job's stages (default: `config.method`'s graph) and write its report.
+
+    The job's upload (`upload_source`) must be in the store. Interrupting (Ctrl-C) cancels the
+    job's running tasks.
+    """
+    graph = tuple(stages) if stages is not None else method_stages(config.method)
+    connected = connect_ray()
+    try:
+        return _JobRun(store_url, job_id, config, graph, on_progress).run()
+    finally:
+        if connected:
+            ray.shutdown()
+
+
+@dataclass
+class _JobRun:
+    store_url: str
+    job_id: str
+    config: ReconstructionConfig
+    stages: tuple[Stage, ...]
+    on_progress: Callable[[ProgressEvent], None] | None
+    status: dict[str, str] = field(default_factory=dict)
+    manifests: dict[str, dict[str, Any]] = field(default_factory=dict)
+    notes: dict[str, str] = field(default_factory=dict)
+    log_lines: list[str] = field(default_factory=list)
+    failure: tuple[str, str, str] | None = None  # stage, kind, message
+
+    def run(self) -> JobResult:
+        self.store = open_store(self.store_url)
+        self.start = time.time()
+        self.log_lines = self.earlier_log()
+        self.log("job", f"started {datetime.now(UTC).isoformat(timespec='seconds')} on Ray")
+        self.store.put_json(self.report_key("config.json"), self.config.model_dump(mode="json"))
+        self.progress_log = ProgressLog.remote()
+        self.node_cpus, self.has_gpus = _cluster_shape()
+        pending: dict[ray.ObjectRef, Stage] = {}
+        try:
+            self.read_external_needs()
+            while True:
+                self.decide_ready(pending)
+                if not pending:
+                    break
+                ready, _ = ray.wait(list(pending), num_returns=1, timeout=_POLL_S)
+                self.drain()
+                for ref in ready:
+                    self.finish(pending.pop(ref), ref)
+                if self.failure:
+                    self.cancel(pending)
+                    pending.clear()
+            self.drain()  # messages that arrived after their stage's result
+        except KeyboardInterrupt:
+            self.cancel(pending)
+            self.log("job", "cancelled")
+            self.write_log()
+            raise
+        finally:
+            ray.kill(self.progress_log)
+        return self.result()
+
+    # -- deciding what each stage does --------------------------------------------------------
+
+    def read_external_needs(self) -> None:
+        names = {stage.name for stage in self.stages}
+        for need in {n for stage in self.stages for n in stage.needs} - names:
+            manifest = stage_manifest.read_manifest(self.store, self.job_id, need)
+            if manifest is None:
+                raise InputError(f"job {self.job_id!r} has no {need}: store its photos first")
+            self.manifests[need], self.status[need] = manifest, "cached"
+
+    def decide_ready(self, pending: dict[ray.ObjectRef, Stage]) -> None:
+        """Decide every stage that can be decided now (one decision can free the next)."""
+        while ready := [s for s in self.undecided() if not self.waits(s)]:
+            for stage in ready:
+                if (ref := self.decide(stage)) is not None:
+                    pending[ref] = stage
+
+    def waits(self, stage: Stage) -> bool:
+        """Whether the stage must wait for a running one (unless the job has failed)."""
+        return not self.failure and any(self.status[n] == "running" for n in stage.needs)
+
+    def undecided(self) -> list[Stage]:
+        """Stages not yet decided whose needs all are."""
+        return [
+            stage
+            for stage in self.stages
+            if stage.name not in self.status and all(n in self.status for n in stage.needs)
+        ]
+
+    def decide(self, stage: Stage) -> ray.ObjectRef | None:
+        """Mark the stage cached / not built / blocked / not run, or submit it."""
+        needs = [self.status[n] for n in stage.needs]
+        if not stage.built:
+            return self.settle(stage, "not built", "not built yet")
+        if self.failure or any(s in ("failed", "not run") for s in needs):
+            return self.settle(stage, "not run", "an earlier stage failed")
+        if any(s in ("not built", "blocked") for s in needs):
+            return self.settle(stage, "blocked", "needs a stage that is not built yet")
+        upstream = {n: stage_manifest.outputs_digest(self.manifests[n]) for n in stage.needs}
+        reason = stage_manifest.check_complete(
+            self.store,
+            self.job_id,
+            stage.folder,
+            version=stage.version,
+            config_digest=stage_manifest.config_hash(self.config, stage.config_sections),
+            upstream=upstream,
+        )
+        if reason is None:
+            self.manifests[stage.name] = stage_manifest.read_manifest(
+                self.store, self.job_id, stage.folder
+            )
+            self.notes[stage.name] = self.manifests[stage.name]["figures"].get("note", "")
+            return self.settle(stage, "cached", "complete from an earlier run")
+        self.status[stage.name] = "running"
+        self.log(stage.name, f"running ({reason})")
+        self.emit(stage.name, "running", 0.0, "queued")
+        return stage_task.options(
+            name=f"{self.job_id}:{stage.name}", **self.resources(stage)
+        ).remote(stage, self.store.url, self.job_id, self.config, upstream, self.progress_log)
+
+    def resources(self, stage: Stage) -> dict[str, float]:
+        cpus = self.node_cpus if stage.cpus is None else min(stage.cpus, self.node_cpus)
+        return {"num_cpus": cpus, "num_gpus": 1 if stage.gpus and self.has_gpus else 0}
+
+    def settle(self, stage: Stage, status: str, message: str) -> None:
+        self.status[stage.name] = status
+        self.log(stage.name, f"{status}: {message}")
+        self.emit(stage.name, status, 1.0 if status == "cached" else 0.0, message)
+        return None
+
+    # -- following running stages -------------------------------------------------------------
+
+    def finish(self, stage: Stage, ref: ray.ObjectRef) -> None:
+        try:
+            manifest = ray.get(ref)
+        except Exception as err:  # a stage's failure is reported in the result, not raised
+            kind, message, detail = _describe_failure(err)
+            self.status[stage.name] = "failed"
+            self.failure = (stage.name, kind, message)
+            self.log(stage.name, f"failed ({kind}): {message}")
+            if detail:
+                self.log(stage.name, detail)
+            self.emit(stage.name, "failed", 0.0, message)
+        else:
+            self.status[stage.name], self.manifests[stage.name] = "ran", manifest
+            self.notes[stage.name] = manifest["figures"].get("note", "")
+            seconds = manifest["timings"]["wall_s"]
+            self.log(stage.name, f"ran in {seconds:.1f} s; figures {manifest['figures']}")
+            self.emit(stage.name, "ran", 1.0, f"{seconds:.1f} s")
+        self.write_log()
+
+    def drain(self) -> None:
+        for stamp, stage, fraction, message in ray.get(self.progress_log.drain.remote()):
+            self.log(stage, message, stamp)
+            if self.status.get(stage) == "running":  # late messages must not reopen a bar
+                self.emit(stage, "running", fraction, message)
+
+    def cancel(self, pending: dict[ray.ObjectRef, Stage]) -> None:
+        for ref, stage in pending.items():
+            ray.cancel(ref, force=True)
+            self.status[stage.name] = "not run"
+            self.log(stage.name, "cancelled")
+
+    # -- reporting ----------------------------------------------------------------------------
+
+    def emit(self, stage: str, status: str, fraction: float, message: str) -> None:
+        if self.on_progress is not None:
+            self.on_progress(ProgressEvent(stage, status, fraction, message))
+
+    def log(self, stage: str, message: str, stamp: float | None = None) -> None:
+        elapsed = (stamp or time.time()) - self.start
+        self.log_lines.append(f"{elapsed:9.1f} s  {stage:<10}  {message}")
+
+    def report_key(self, name: str) -> str:
+        return job_key(self.job_id, f"report/{name}")
+
+    def earlier_log(self) -> list[str]:
+        """The log of the job's earlier runs, if any: each run appends to it."""
+        try:
+            return self.store.get_bytes(self.report_key("log.txt")).decode().splitlines()
+        except ArtifactNotFound:
+            return []
+
+    def write_log(self) -> None:
+        self.store.put_bytes(
+            self.report_key("log.txt"), ("\n".join(self.log_lines) + "\n").encode()
+        )
+
+    def result(self) -> JobResult:
+        rows = []
+        for stage in self.stages:
+            manifest = self.manifests.get(stage.name)
+            status = self.status.get(stage.name, "not run")
+            timings = manifest["timings"] if manifest and status in ("ran", "cached") else None
+            row = stage_timings.stage_row(
+                self.config.method, stage.name, status, timings, self.notes.get(stage.name, "")
+            )
+            row["figures"] = manifest["figures"] if timings else None
+            rows.append(row)
+        not_built = tuple(s.name for s in self.stages if self.status.get(s.name) == "not built")
+        done = {s.name for s in self.stages if self.status.get(s.name) in ("ran", "cached")}
+        job_status = "failed" if self.failure else ("incomplete" if not_built else "succeeded")
+        timings = stage_timings.build_timings(
+            job_id=self.job_id,
+            method=self.config.method,
+            preset=self.config.preset,
+            status=job_status,
+            run_wall_s=time.time() - self.start,
+            rows=rows,
+        )
+        self.store.put_json(self.report_key("timings.json"), timings)
+        self.log("job", f"{job_status} in {timings['run_wall_s']:.1f} s")
+        self.write_log()
+        stage_name, kind, message = self.failure or (None, None, None)
+        return JobResult(
+            job_id=self.job_id,
+            status=job_status,
+            timings=timings,
+            figures={row["stage"]: row["figures"] for row in rows if row["figures"] is not None},
+            not_built=not_built,
+            not_produced=tuple(key for key, stage in PRODUCTS if stage not in done),
+            failed_stage=stage_name,
+            error=message,
+            error_kind=kind,
+        )
+
+
+def _cluster_shape() -> tuple[int, bool]:
+    """(CPUs of the largest alive node, whether the cluster has any GPU)."""
+    nodes = [node["Resources"] for node in ray.nodes() if node.get("Alive")]
+    cpus = max((int(r.get("CPU", 0)) for r in nodes), default=1)
+    return max(cpus, 1), any(r.get("GPU", 0) > 0 for r in nodes)
+
+
+def _describe_failure(err: BaseException) -> tuple[str, str, str]:
+    """(kind, message for the user, detail for the log) of a failed stage task."""
+    cause = getattr(err, "cause", None) or err
+    if isinstance(cause, InputError):
+        return "input", str(cause), ""
+    if isinstance(cause, TransientError):
+        return "transient", f"{cause} (still failing after {MAX_RETRIES} retries)", str(err)
+    if isinstance(err, ray.exceptions.RayTaskError):
+        return "internal", f"{type(cause).__name__}: {cause}", str(err)
+    first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+    return "internal", f"{type(err).__name__}: {first_line}", str(err)

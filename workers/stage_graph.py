@@ -1,0 +1,70 @@
+"""Each method's stage graph (design.md's stage table), and what a finished job holds.
+
+`METHODS` lists every stage of a method in an order where each follows what it needs; the
+built ones carry their function (workers/stages/). A stage whose `run` is None is not built
+yet: the driver lists it as such and runs nothing that needs it. To add a stage, write
+`workers/stages/<name>.py` with `run(store, job_id, config, progress) -> figures` and put it
+in the graphs below in place of its `None`.
+"""
+
+from __future__ import annotations
+
+from pipeline.errors import ConfigError
+from workers.stages import field, ingest, poses
+from workers.stages.base import Stage
+
+
+def _later_stages(field_needs: tuple[str, ...]) -> tuple[Stage, ...]:
+    """grid .. evaluate: not built yet for either method."""
+    return (
+        Stage("grid", None, needs=field_needs),
+        Stage("mesh", None, needs=("grid",)),
+        Stage("simplify", None, needs=("mesh",)),
+        Stage("appearance", None, needs=("simplify", "poses")),
+        Stage("export", None, needs=("appearance",)),
+        Stage("evaluate", None, needs=("export", "poses")),
+    )
+
+
+_INGEST = Stage(
+    "ingest", ingest.run, needs=(ingest.UPLOAD,), folder=ingest.INPUT, config_sections=("ingest",)
+)
+_POSES = Stage("poses", poses.run, needs=("ingest",), config_sections=("poses", "seed"), cpus=None)
+
+METHODS: dict[str, tuple[Stage, ...]] = {
+    "bakedsdf": (
+        _INGEST,
+        _POSES,
+        Stage(
+            "field",
+            field.run,
+            needs=("ingest", "poses"),
+            config_sections=("method", "data", "field", "seed"),
+            cpus=None,
+            gpus=True,
+        ),
+        *_later_stages(("field",)),
+    ),
+    "bog": (
+        _INGEST,
+        _POSES,
+        Stage("proposal", None, needs=("ingest", "poses")),
+        Stage("field", None, needs=("proposal",), gpus=True),
+        *_later_stages(("field",)),
+    ),
+}
+
+# What a finished job holds, and the stage that writes it (keys relative to the job).
+PRODUCTS: tuple[tuple[str, str], ...] = (
+    ("mesh/", "mesh"),
+    ("export/scene.glb.gz", "export"),
+    ("export/viewer/index.html", "export"),
+    ("report/metrics.json", "evaluate"),
+)
+
+
+def method_stages(method: str) -> tuple[Stage, ...]:
+    """The stage graph of `method`, in an order where every stage follows what it needs."""
+    if method not in METHODS:
+        raise ConfigError(f"unknown method {method!r}; choose one of: {', '.join(METHODS)}")
+    return METHODS[method]
