@@ -35,7 +35,7 @@ from workers import stage_manifest, stage_timings
 from workers.artifact_store import open_store
 from workers.stage_graph import PRODUCTS, method_stages
 from workers.stage_manifest import SCRATCH, job_key
-from workers.stages.base import Stage
+from workers.stages.base import SUBTASKS, Stage
 from workers.stages.ingest import upload_source
 
 __all__ = ["JobResult", "ProgressEvent", "run_job", "stage_task", "upload_source"]
@@ -135,6 +135,7 @@ def stage_task(
     with stage_timings.task_meter(gpus) as timings:
         figures = stage.run(store, job_id, config, progress)
     timings.update(tasks=1, retries=attempt - 1)
+    _add_subtasks(timings, figures.pop(SUBTASKS, None))
     manifest = stage_manifest.build_manifest(
         store,
         job_id,
@@ -149,6 +150,16 @@ def stage_task(
     stage_manifest.write_manifest(store, stage.folder, manifest)
     store.delete_prefix(job_key(job_id, f"{stage.folder}/{SCRATCH}"))
     return manifest
+
+
+def _add_subtasks(timings: dict[str, Any], subtasks: dict[str, Any] | None) -> None:
+    """Count the Ray tasks a sharded stage fanned out in its row: tasks, their CPU-seconds
+    (one CPU each, for their wall time) and the largest peak memory among their workers."""
+    if not subtasks:
+        return
+    timings["tasks"] += subtasks["tasks"]
+    timings["cpu_s"] += subtasks["cpu_s"]
+    timings["peak_rss_bytes"] = max(timings["peak_rss_bytes"], subtasks["peak_rss_bytes"])
 
 
 def _prepare_folder(store, job_id: str, stage: Stage, owner: dict[str, Any]) -> None:

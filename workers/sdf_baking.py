@@ -54,6 +54,15 @@ class TaskFigures:
         pid = result["pid"]
         self.peak_rss[pid] = max(self.peak_rss.get(pid, 0), result["peak_rss"])
 
+    def subtasks(self, *others: TaskFigures) -> dict:
+        """The stage's `subtasks` figure (workers/stages/base.py), with other fan-outs'."""
+        every = (self, *others)
+        return {
+            "tasks": sum(f.tasks for f in every),
+            "cpu_s": sum(f.task_seconds for f in every),
+            "peak_rss_bytes": max(max(f.peak_rss.values(), default=0) for f in every),
+        }
+
 
 def _stamp(start: float, **out) -> dict:
     return out | {
@@ -153,7 +162,7 @@ def block_name(block) -> str:
     return "b_{}_{}_{}".format(*(int(b) for b in block))
 
 
-def parseblock_name(name: str) -> Block:
+def parse_block_name(name: str) -> Block:
     return tuple(int(x) for x in name.removeprefix("b_").split("_"))
 
 

@@ -10,15 +10,13 @@ in the graphs below in place of its `None`.
 from __future__ import annotations
 
 from pipeline.errors import ConfigError
-from workers.stages import field, ingest, poses
+from workers.stages import field, grid, ingest, mesh, poses
 from workers.stages.base import Stage
 
 
-def _later_stages(field_needs: tuple[str, ...]) -> tuple[Stage, ...]:
-    """grid .. evaluate: not built yet for either method."""
+def _later_stages() -> tuple[Stage, ...]:
+    """simplify .. evaluate: not built yet for either method."""
     return (
-        Stage("grid", None, needs=field_needs),
-        Stage("mesh", None, needs=("grid",)),
         Stage("simplify", None, needs=("mesh",)),
         Stage("appearance", None, needs=("simplify", "poses")),
         Stage("export", None, needs=("appearance",)),
@@ -43,14 +41,24 @@ METHODS: dict[str, tuple[Stage, ...]] = {
             cpus=None,
             gpus=True,
         ),
-        *_later_stages(("field",)),
+        # Both fan out Ray tasks of their own; the stage task itself only waits on them.
+        Stage(
+            "grid",
+            grid.run,
+            needs=("field", "ingest", "poses"),
+            config_sections=("data", "field", "mesh"),
+        ),
+        Stage("mesh", mesh.run, needs=("grid",), config_sections=("mesh",)),
+        *_later_stages(),
     ),
     "bog": (
         _INGEST,
         _POSES,
         Stage("proposal", None, needs=("ingest", "poses")),
         Stage("field", None, needs=("proposal",), gpus=True),
-        *_later_stages(("field",)),
+        Stage("grid", None, needs=("field",)),
+        Stage("mesh", None, needs=("grid",)),
+        *_later_stages(),
     ),
 }
 

@@ -56,7 +56,9 @@ def add_parser(subparsers) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("name", choices=tuple(BENCHES), help="which benchmark")
-    parser.add_argument("--steps", type=int, default=6, help="field: steps per case (first compiles)")
+    parser.add_argument(
+        "--steps", type=int, default=6, help="field: steps per case (first compiles)"
+    )
     parser.add_argument(
         "--resolutions",
         type=int,

@@ -45,12 +45,13 @@ def test_json_summary(first_run):
     code, summary, out = first_run
     assert code == 0 and summary["status"] == "incomplete" and summary["job_id"] == "sphere"
     stages = {row["stage"]: row["status"] for row in summary["timings"]["stages"]}
-    assert stages["ingest"] == stages["poses"] == stages["field"] == "ran"
+    assert all(stages[s] == "ran" for s in ("ingest", "poses", "field", "grid", "mesh"))
     assert stages["export"] == "not built" and "export/scene.glb.gz" in summary["not_produced"]
     assert math.isfinite(summary["figures"]["field"]["heldout_psnr"])
     job = out / "jobs" / "sphere"
     assert summary["artifacts"] == str(job.resolve())
     assert (job / "report" / "timings.json").is_file() and (job / "field" / "params.npz").is_file()
+    assert (job / "mesh" / "mesh.ply").is_file() and summary["figures"]["mesh"]["faces"] > 0
 
 
 def test_rerun_prints_the_time_table_from_cached_stages(first_run, dataset, capsys):
@@ -59,7 +60,7 @@ def test_rerun_prints_the_time_table_from_cached_stages(first_run, dataset, caps
     text = " ".join(capsys.readouterr().out.split())
     for expected in ("time per stage", "cached", "not built", "BOG h", "Table 10", "60.1"):
         assert expected in text, expected
-    assert "not produced yet: mesh/, export/scene.glb.gz" in text and "held-out PSNR" in text
+    assert "not produced yet: export/scene.glb.gz" in text and "held-out PSNR" in text
 
 
 def test_two_photos_fail_naming_the_stage(tmp_path, capsys):

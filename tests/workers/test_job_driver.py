@@ -8,6 +8,7 @@ retry resumes from that checkpoint.
 
 import functools
 import hashlib
+import json
 import math
 import os
 import sys
@@ -26,6 +27,7 @@ from pipeline.dataset import load_dataset
 from pipeline.errors import TransientError
 from pipeline.nerf_transforms import write_transforms
 from pipeline.rays import camera_rays
+from pipeline.scene_normalization import SceneTransform
 from pipeline.sdf_training import psnr
 from workers import stage_manifest
 from workers.directory_store import DirectoryStore
@@ -38,8 +40,8 @@ from workers.stages.base import Stage
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
 
 JOB = "sphere"
-BUILT = ("ingest", "poses", "field")
-NOT_BUILT = ("grid", "mesh", "simplify", "appearance", "export", "evaluate")
+BUILT = ("ingest", "poses", "field", "grid", "mesh")
+NOT_BUILT = ("simplify", "appearance", "export", "evaluate")
 # On `tiny`; tests/services/test_cli_reconstruct.py uses the same, so the two share compilations.
 SETTINGS = [
     "data.downscale=1",
@@ -152,6 +154,22 @@ def test_job_runs_the_built_stages_and_lists_the_rest(job):
     assert result.figures["poses"]["source"] == "transforms.json"
 
 
+def test_the_baked_mesh_is_the_photographed_sphere(job):
+    store = job["store"]
+    with np.load(job_file(store, "mesh/mesh.npz")) as mesh:
+        vertices, faces = mesh["vertices"], mesh["faces"]
+    transform = SceneTransform.from_dict(
+        json.loads(job_file(store, "field/field.json").read_text())["transform"]
+    )
+    radius = np.linalg.norm(transform.to_world(vertices), axis=1)
+    assert len(faces) > 1000
+    assert np.mean(np.abs(radius - 0.5) < 0.05) > 0.9  # the true sphere has radius 0.5
+    figures = job["result"].figures
+    assert figures["grid"]["blocks_evaluated"] < figures["grid"]["blocks_total"]
+    assert figures["mesh"]["faces"] == len(faces)
+    assert figures["mesh"]["seen_cells"] <= figures["mesh"]["cells_after_growing"]
+
+
 def test_artifact_layout_and_checksums(job):
     store = job["store"]
     for relative in (
@@ -162,12 +180,16 @@ def test_artifact_layout_and_checksums(job):
         "field/params.npz",
         "field/field.json",
         "field/heldout/images_view_00.png",
+        "grid/grid.json",
+        "grid/visibility.npy",
+        "mesh/mesh.npz",
+        "mesh/mesh.ply",
         "report/timings.json",
         "report/log.txt",
         "report/config.json",
     ):
         assert job_file(store, relative).is_file(), relative
-    for folder in ("upload", "input", "poses", "field"):
+    for folder in ("upload", "input", "poses", "field", "grid", "mesh"):
         manifest = stage_manifest.read_manifest(store, JOB, folder)
         assert manifest["outputs"], folder
         for key, meta in manifest["outputs"].items():
@@ -188,10 +210,13 @@ def test_time_table(job):
     for name in BUILT:
         row = rows[name]
         assert row["wall_s"] > 0 and row["cpu_s"] >= 0 and row["gpu_s"] == 0.0
-        assert row["tasks"] == 1 and row["peak_rss_bytes"] > 50 << 20
+        assert row["peak_rss_bytes"] > 50 << 20
+        # grid and mesh fan out tasks of their own, counted in their rows
+        assert row["tasks"] == 1 if name in ("ingest", "poses", "field") else row["tasks"] > 1
     assert rows["field"]["retries"] == 1 and rows["ingest"]["retries"] == 0
     assert rows["field"]["reference_hours"] == pytest.approx(9.5)
-    assert rows["mesh"]["wall_s"] is None and rows["mesh"]["reference_hours"] == 20.7
+    assert rows["mesh"]["reference_hours"] == 20.7
+    assert rows["simplify"]["wall_s"] is None and rows["simplify"]["reference_hours"] == 3.7
     assert rows["poses"]["note"] == "cameras from transforms.json"
     assert result.timings["total"]["reference_hours"] == 60.1
 
@@ -217,7 +242,8 @@ def test_progress_reaches_the_caller(job):
     fractions = [e.fraction for e in field_events if e.status == "running"]
     assert any(0 < f < 1 for f in fractions) and field_events[-1].status == "ran"
     assert any(e.message.startswith("step 150/150") for e in field_events)
-    assert {e.status for e in job["events"] if e.stage == "mesh"} == {"not built"}
+    assert {e.status for e in job["events"] if e.stage == "simplify"} == {"not built"}
+    assert any("region growing" in e.message for e in job["events"] if e.stage == "mesh")
 
 
 def test_second_run_skips_complete_stages(job):
@@ -287,8 +313,7 @@ def test_user_error_fails_its_stage_at_once(tmp_path):
     assert result.error_kind == "input" and "only 2 photo(s)" in result.error
     assert statuses(result) == {
         "ingest": "failed",
-        "poses": "not run",
-        "field": "not run",
+        **dict.fromkeys(("poses", "field", "grid", "mesh"), "not run"),
         **dict.fromkeys(NOT_BUILT, "not built"),
     }
     log = (store.root / "jobs" / "two" / "report" / "log.txt").read_text()

@@ -10,6 +10,11 @@ from pipeline.config import ReconstructionConfig
 from workers.artifact_store import ArtifactStore
 
 ProgressFn = Callable[[float, str], None]
+
+# A figure a sharded stage returns about the Ray tasks it fanned out:
+# {"tasks": int, "cpu_s": float, "peak_rss_bytes": int}; the driver adds it to the stage's row
+# of the time table (and does not keep it among the figures).
+SUBTASKS = "subtasks"
 StageFn = Callable[[ArtifactStore, str, ReconstructionConfig, ProgressFn], dict[str, Any]]
 
 

@@ -66,7 +66,7 @@ class StoreCheckpoints:
 def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progress) -> dict:
     """Train the field, render the held-out views; returns the figures."""
     with tempfile.TemporaryDirectory(prefix="kiln-field-") as tmp:
-        dataset, background = _load(store, job_id, config, Path(tmp))
+        dataset, background = load_job_dataset(store, job_id, config, Path(tmp))
     images, cameras = dataset.subset(dataset.train)
     result = train_sdf_field(
         pixel_set(images, cameras),
@@ -95,9 +95,11 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
     }
 
 
-def _load(
+def load_job_dataset(
     store: ArtifactStore, job_id: str, config: ReconstructionConfig, tmp: Path
 ) -> tuple[Dataset, tuple[float, float, float] | None]:
+    """The job's posed dataset (downloaded into `tmp`) and its background colour (None:
+    unbounded)."""
     if cameras_from_transforms(store, job_id):
         folder = download(store, job_id, INPUT, tmp / INPUT)
         dataset = load_dataset(folder / TRANSFORMS, config.data)

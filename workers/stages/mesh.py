@@ -1,0 +1,76 @@
+"""The mesh stage (BakedSDF): `grid/` -> `mesh/`.
+
+Marching cubes at the iso-value on the seen cells of every evaluated block, then region growing
+(pipeline/region_growing.py) to close the holes the visibility mask leaves, each iteration
+re-meshing only the blocks whose mask grew (Ray tasks, workers/sdf_baking.StoreMesher). The
+blocks' meshes are welded (pipeline/block_marching_cubes.py) and mapped back to the scene's
+normalised coordinates (inverse contraction). Writes:
+  mesh/mesh.npz   vertices [n, 3] float32 (normalised scene coordinates), faces [m, 3] int32
+  mesh/mesh.ply   the same, binary PLY (for MeshLab, Blender)
+Figures: vertices, faces, seen_cells, cells_after_growing, growing_iterations, blocks_meshed,
+watertight.
+"""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import trimesh
+
+from pipeline.block_grid import BlockGrid
+from pipeline.block_marching_cubes import weld_blocks
+from pipeline.config import ReconstructionConfig
+from pipeline.contraction import uncontract
+from pipeline.region_growing import cells_to_masks, grow_regions
+from workers.artifact_store import ArtifactStore
+from workers.sdf_baking import StoreMesher, parse_block_name
+from workers.stage_manifest import job_key
+from workers.stages.base import SUBTASKS
+
+FOLDER = "mesh"
+
+
+def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progress) -> dict:
+    description = store.get_json(job_key(job_id, "grid/grid.json"))
+    grid = BlockGrid(
+        description["resolution"], description["block_cells"], description["lo"], description["hi"]
+    )
+    index = {
+        parse_block_name(name): job_key(job_id, key) for name, key in description["values"].items()
+    }
+    with io.BytesIO(store.get_bytes(job_key(job_id, "grid/visibility.npy"))) as f:
+        cells = np.load(f)
+    mesher = StoreMesher(grid, store.url, index, description["level"])
+    iterations = config.mesh.region_growing_iterations
+    progress(0.0, f"marching cubes on {len(cells):,} seen cells")
+    meshes, masks, growth = grow_regions(
+        cells_to_masks(cells, grid),
+        mesher,
+        grid,
+        iterations,
+        progress=lambda d, t: progress(0.9 * d / max(t, 1), f"region growing {d}/{t}"),
+    )
+    vertices, faces = weld_blocks(meshes.values())
+    points = uncontract(grid.coords(vertices)).astype(np.float32)
+    store.put_bytes(job_key(job_id, f"{FOLDER}/mesh.npz"), _npz(points, faces))
+    mesh = trimesh.Trimesh(points, faces, process=False)
+    store.put_bytes(job_key(job_id, f"{FOLDER}/mesh.ply"), mesh.export(file_type="ply"))
+    progress(1.0, f"{len(points):,} vertices, {len(faces):,} faces")
+    return {
+        "vertices": int(len(points)),
+        "faces": int(len(faces)),
+        "seen_cells": growth.cells_initial,
+        "cells_after_growing": growth.cells_final,
+        "growing_iterations": growth.iterations,
+        "blocks_meshed": growth.blocks_remeshed,
+        "watertight": bool(len(faces)) and bool(mesh.is_watertight),
+        SUBTASKS: mesher.figures.subtasks(),
+        "note": f"{len(faces):,} faces, {growth.iterations} growing iterations",
+    }
+
+
+def _npz(vertices: np.ndarray, faces: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    np.savez(buffer, vertices=vertices, faces=faces)
+    return buffer.getvalue()
