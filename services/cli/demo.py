@@ -3,32 +3,34 @@
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from pathlib import Path
 
-from services.cli.console import err_console, out_console, progress_bar
+from pipeline.pose_alignment import compare_to_reference, read_reference_cameras
+from services.cli.console import err_console, key_value_table, out_console, progress_bar
 from services.cli.options import add_config_options, config_from_args
-from services.cli.poses import print_summary, run_poses
+from services.cli.reconstruct import StageBars, print_result
 
-# Stages of design.md that are not built yet, in pipeline order.
-NOT_BUILT = ("field", "grid", "mesh", "simplify", "appearance", "export", "evaluate")
+JOB = "sample"
 
 
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
         "demo",
         help="run what Kiln has on the bundled sample scene",
-        description="Render the bundled sample scene and run the stages built so far on it "
-        "(ingest, poses), checking the recovered cameras against the true ones. The stages "
-        f"not built yet ({', '.join(NOT_BUILT)}) are listed, not run.",
+        description="Render the bundled sample scene (photos plus their true cameras and "
+        "mesh) and run a reconstruction job on the photos with every stage built so far "
+        "(ingest, poses with COLMAP, field, grid, mesh) as Ray tasks on a local Ray. Prints "
+        "the per-stage time table and checks the recovered cameras against the true ones. "
+        "At the default `preview` preset this takes about 15 minutes on 2 CPU cores; "
+        "`--preset tiny` about 3.",
     )
     parser.add_argument(
         "--out",
         type=Path,
         default=Path("kiln-data/demo"),
         metavar="DIR",
-        help="working folder (default kiln-data/demo)",
+        help="working folder (default kiln-data/demo); a second run resumes",
     )
     parser.add_argument("--views", type=int, default=48, help="sample photos (default 48)")
     add_config_options(parser, default_preset="preview")
@@ -36,7 +38,10 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipeline.sample_scene import write_sample  # JAX-backed: loaded only when run
+    # JAX- and Ray-backed: loaded only when run.
+    from pipeline.sample_scene import write_sample
+    from workers.artifact_store import open_store
+    from workers.job_driver import run_job, upload_source
 
     config = config_from_args(args)
     start = time.perf_counter()
@@ -48,18 +53,21 @@ def run(args: argparse.Namespace) -> int:
             views=args.views,
             progress=lambda done, total: update(done / total, f"{done}/{total} views"),
         )
-    poses_dir = args.out / "poses"
-    summary = run_poses(
-        sample_dir / "images",
-        poses_dir,
-        config,
-        threads=os.cpu_count(),
-        ground_truth=sample_dir / "transforms.json",
-    )
-    print_summary(summary, poses_dir, as_json=False)
-    out_console.print(
-        f"demo finished in {time.perf_counter() - start:.1f} s. Not built yet, so not run: "
-        f"{', '.join(NOT_BUILT)}; no mesh or viewer link yet."
-    )
-    err_console.print(f"outputs in {args.out}")
-    return 0
+    store = open_store(str(args.out))
+    upload_source(store, JOB, sample_dir / "images")
+    with StageBars(enabled=True) as bars:
+        result = run_job(store.url, JOB, config, on_progress=bars.update)
+    job_dir = args.out.resolve() / "jobs" / JOB
+    print_result(result, job_dir)
+    if (job_dir / "poses" / "sparse").is_dir():
+        errors = compare_to_reference(
+            read_reference_cameras(job_dir / "poses" / "sparse"),
+            read_reference_cameras(sample_dir / "transforms.json"),
+        )
+        out_console.print(key_value_table("recovered cameras vs the true ones", errors))
+    out_console.print(f"demo finished in {time.perf_counter() - start:.1f} s")
+    if (job_dir / "mesh" / "mesh.ply").is_file():
+        err_console.print(
+            f"mesh: {job_dir / 'mesh' / 'mesh.ply'} (true mesh: {sample_dir / 'mesh.ply'})"
+        )
+    return 0 if result.status != "failed" else 1
