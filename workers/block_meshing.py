@@ -112,33 +112,37 @@ def mesh_field(
         max_in_flight = 2 * max(1, int(ray.available_resources().get("CPU", 1)))
     stats = MeshingStats(blocks_total=grid.num_blocks, blocks_active=len(blocks))
     fn_ref = ray.put(fn)
-    pending, meshes, done = [], [], 0
-    for batch in batches:
+    # Welded in batch order, whatever order the tasks finish in: the same mesh every run.
+    meshes: list[BlockMesh | None] = [None] * len(batches)
+    pending, done = {}, 0
+    for number, batch in enumerate(batches):
         if len(pending) >= max_in_flight:
-            finished, pending = ray.wait(pending, num_returns=1)
-            done += _collect(ray.get(finished), meshes, stats)
+            done += _wait_one(pending, meshes, stats)
             _report(progress, done, len(batches))
-        pending.append(_mesh_blocks_task.remote(fn_ref, grid, batch, level, lipschitz, sub_cells))
+        task = _mesh_blocks_task.remote(fn_ref, grid, batch, level, lipschitz, sub_cells)
+        pending[task] = number
     while pending:
-        finished, pending = ray.wait(pending, num_returns=1)
-        done += _collect(ray.get(finished), meshes, stats)
+        done += _wait_one(pending, meshes, stats)
         _report(progress, done, len(batches))
     vertices, faces = weld_blocks(meshes)
     stats.wall_seconds = time.perf_counter() - start
     return vertices, faces, stats
 
 
-def _collect(results: list[dict], meshes: list[BlockMesh], stats: MeshingStats) -> int:
-    for r in results:
-        # A copy, so the object store's buffer is released now rather than at the end.
-        mesh = r["mesh"]
-        meshes.append(BlockMesh(mesh.vertices.copy(), mesh.faces.copy(), mesh.edge_keys.copy()))
-        stats.points_evaluated += r["points"]
-        stats.blocks_with_faces += r["with_faces"]
-        stats.tasks += 1
-        stats.task_seconds += r["seconds"]
-        stats.worker_peak_rss[r["pid"]] = max(stats.worker_peak_rss.get(r["pid"], 0), r["peak_rss"])
-    return len(results)
+def _wait_one(pending: dict, meshes: list, stats: MeshingStats) -> int:
+    """Wait for one task of `pending` ({ref: batch number}) and file its result."""
+    (ref,), _ = ray.wait(list(pending), num_returns=1)
+    number = pending.pop(ref)
+    r = ray.get(ref)
+    # A copy, so the object store's buffer is released now rather than at the end.
+    mesh = r["mesh"]
+    meshes[number] = BlockMesh(mesh.vertices.copy(), mesh.faces.copy(), mesh.edge_keys.copy())
+    stats.points_evaluated += r["points"]
+    stats.blocks_with_faces += r["with_faces"]
+    stats.tasks += 1
+    stats.task_seconds += r["seconds"]
+    stats.worker_peak_rss[r["pid"]] = max(stats.worker_peak_rss.get(r["pid"], 0), r["peak_rss"])
+    return 1
 
 
 def _report(progress, done: int, total: int) -> None:

@@ -51,7 +51,7 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
         iterations,
         progress=lambda d, t: progress(0.9 * d / max(t, 1), f"region growing {d}/{t}"),
     )
-    vertices, faces = weld_blocks(meshes.values())
+    vertices, faces = weld_blocks(meshes[b] for b in sorted(meshes))  # the same every run
     points = uncontract(grid.coords(vertices)).astype(np.float32)
     store.put_bytes(job_key(job_id, f"{FOLDER}/mesh.npz"), _npz(points, faces))
     mesh = trimesh.Trimesh(points, faces, process=False)

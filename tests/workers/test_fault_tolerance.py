@@ -1,0 +1,82 @@
+"""Lost workers on a real two-node Ray cluster (a head and a second node, both on 127.0.0.1)."""
+
+import os
+import socket
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+import ray
+
+from pipeline.analytic_sdf import Torus
+from pipeline.block_grid import BlockGrid
+from workers.block_meshing import mesh_field
+
+RAY = str(Path(sys.executable).with_name("ray"))
+TORUS = Torus((0.0123, -0.0311, 0.0217), 1.1, 0.5)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    port = free_port()
+    common = ["--num-cpus=1", "--disable-usage-stats", "--node-ip-address=127.0.0.1"]
+    env = {**os.environ, "RAY_ADDRESS": ""}
+    subprocess.run(
+        [RAY, "start", "--head", f"--port={port}", "--include-dashboard=false", *common],
+        check=True,
+        capture_output=True,
+        env=env,
+        timeout=120,
+    )
+    try:
+        subprocess.run(
+            [RAY, "start", f"--address=127.0.0.1:{port}", *common],
+            check=True,
+            capture_output=True,
+            env=env,
+            timeout=120,
+        )
+        ray.init(address=f"127.0.0.1:{port}", log_to_driver=False)
+        yield tmp_path_factory.mktemp("faults")
+        ray.shutdown()
+    finally:
+        subprocess.run([RAY, "stop", "--force"], capture_output=True, timeout=120)
+
+
+@dataclass(frozen=True)
+class DiesOnce:
+    """The torus, except that the first process to evaluate a point near `trigger` dies
+    (a lost worker: the node's process is gone, not an exception)."""
+
+    marker: str
+    trigger: tuple[float, float, float] = (1.6, 0.0, 0.0)
+
+    def __call__(self, points):
+        near = np.linalg.norm(points - np.asarray(self.trigger, np.float32), axis=1) < 0.2
+        if near.any() and not os.path.exists(self.marker):
+            Path(self.marker).touch()
+            os._exit(1)
+        return TORUS(points)
+
+
+def test_the_cluster_has_two_nodes(cluster):
+    assert len([n for n in ray.nodes() if n["Alive"]]) == 2
+
+
+def test_a_killed_grid_worker_costs_a_retried_task_and_the_same_mesh(cluster):
+    grid = BlockGrid(resolution=97, block_cells=16)
+    want_v, want_f, _ = mesh_field(TORUS, grid)
+    marker = cluster / "died"
+    got_v, got_f, stats = mesh_field(DiesOnce(str(marker)), grid)
+    assert marker.exists()  # a worker did die
+    assert np.array_equal(got_v, want_v) and np.array_equal(got_f, want_f)
+    assert len(stats.worker_peak_rss) >= 2  # the tasks ran in more than one worker process
