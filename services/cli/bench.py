@@ -34,6 +34,7 @@ def _fusion(args: argparse.Namespace) -> dict:
 BENCHES: dict[str, Callable[[argparse.Namespace], dict]] = {
     "field": _field,
     "mesh": _mesh,
+    "fusion": _fusion,
 }
 
 DESCRIPTION = """\
@@ -43,8 +44,9 @@ Run a benchmark and print its rows and ratios (one JSON object with --json).
           each; the preset's field configuration sets the model and batch size.
   mesh    block marching cubes of an analytic SDF on 2 Ray workers against skimage's marching
           cubes of the dense grid: seconds and peak RSS per resolution (--resolutions).
-  fusion  50 depth maps (640x480) fused into one truncated signed-distance grid by Kiln and by
-          Open3D: seconds, and the Chamfer distance between the two meshes in voxels.
+  fusion  50 depth maps (640x480) fused into one 512^3 truncated signed-distance grid by Kiln
+          and by Open3D 0.19 (pip install -e '.[bench]'): seconds, peak RSS, and the Chamfer
+          distance between the meshes in voxels; a missing Open3D is reported, not faked.
 """
 
 

@@ -1,0 +1,172 @@
+"""Which blocks of a sparse grid the truncation bands of a depth map reach (fusion's allocation).
+
+Terms as in volumetric_fusion.py: a `BlockGrid` in contracted space, block b holding the points
+`b * B + [0, B)^3`; a depth map [H, W] of z-depths (finite > 0: a surface); `mu` the truncation
+in contracted units. A pixel's band is its ray from mu in front of the surface it saw to mu
+behind it, measured in contracted space. A block is *touched* when some band comes within a
+pixel's footprint of it: the voxels a view can give a band vote all lie in touched blocks, so
+fusion allocates only those (memory grows with the surface, not with R^3).
+
+Each band is taken as the box around its ends (and middle, where the contraction bends it),
+grown by the pixel's footprint there and, in contracted space, a quarter voxel for the bend.
+Neighbouring pixels give nearly the same box, so boxes are reduced to distinct (first block,
+span) codes before they are expanded into block keys.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+
+from pipeline.block_grid import BlockGrid
+from pipeline.cameras import Camera
+from pipeline.contraction import contract
+from pipeline.errors import InputError
+from pipeline.rays import image_uv, pixel_rays
+
+_BEND_VOXELS = 0.25  # allocation margin for the bend of a ray in contracted space
+
+
+def block_keys(blocks: np.ndarray, grid: BlockGrid) -> np.ndarray:
+    """[k] int64 linear id of block indices [k, 3] (row-major over blocks_per_axis^3)."""
+    n = grid.blocks_per_axis
+    b = np.asarray(blocks, np.int64).reshape(-1, 3)
+    return (b[:, 0] * n + b[:, 1]) * n + b[:, 2]
+
+
+def blocks_of_keys(keys: np.ndarray, grid: BlockGrid) -> np.ndarray:
+    """[k, 3] int64 block indices of linear ids [k] (the inverse of `block_keys`)."""
+    n = grid.blocks_per_axis
+    return np.stack([keys // (n * n), (keys // n) % n, keys % n], axis=-1)
+
+
+def contraction_scale(points: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """[n] how much `contract` stretches a small step along `directions` [n, 3] (unit) at
+    world `points` [n, 3]: |J(x) d|. 1 inside the unit ball; outside, with r = |x| and
+    c = cos(x, d), sqrt(((2 - 1/r) / r)^2 (1 - c^2) + (c / r^2)^2)."""
+    norm = np.linalg.norm(points, axis=-1)
+    r = np.maximum(norm, 1.0)
+    cos = np.einsum("ni,ni->n", points, directions) / r
+    tangential = (2.0 - 1.0 / r) / r
+    scale = np.sqrt(tangential**2 * np.maximum(1.0 - cos**2, 0.0) + (cos / r**2) ** 2)
+    return np.where(norm <= 1.0, 1.0, scale)
+
+
+def surface_points(depth: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """The world points a depth map saw and their unit ray directions, each [P, 3] float64
+    (pixels with a finite positive depth only)."""
+    seen = np.isfinite(depth) & (depth > 0)
+    intrinsics = (camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height)
+    local = _camera_frame_rays(*intrinsics)[seen]
+    dirs = np.einsum("pj,ij->pi", local, camera.rotation)
+    return camera.centre + dirs * (depth[seen] / local[:, 2])[:, None], dirs
+
+
+@functools.lru_cache(maxsize=4)
+def _camera_frame_rays(fx: float, fy: float, cx: float, cy: float, width: int, height: int):
+    """[H, W, 3] unit ray directions of every pixel centre in the camera frame (read-only)."""
+    dirs = pixel_rays(np.array([fx, fy, cx, cy]), np.eye(4)[:3], image_uv(width, height))[1]
+    dirs.setflags(write=False)
+    return dirs
+
+
+def touched_blocks(
+    depth: np.ndarray, camera: Camera, grid: BlockGrid, truncation: float
+) -> np.ndarray:
+    """[k, 3] int64 the blocks (unique, sorted by key) that the truncation band of a depth map
+    reaches: each pixel's ray from mu in front of its surface to mu behind it (mu in contracted
+    units), taken as the box around its ends (and middle, where contracted) grown by the pixel's
+    footprint there, plus a quarter voxel for the bend of a ray in contracted space."""
+    points, dirs = surface_points(depth, camera)
+    pixel = 0.75 / min(camera.fx, camera.fy)  # the widest a pixel's frustum is, per unit depth
+    # Bands wholly inside the unit ball need no contraction: their ends are mu away in the world.
+    in_ball = np.linalg.norm(points, axis=1) + truncation <= 1.0
+    if in_ball.all():
+        parts = [(points, dirs, False)]
+    else:
+        parts = [(points[in_ball], dirs[in_ball], False), (points[~in_ball], dirs[~in_ball], True)]
+    boxes = [_band_boxes(p, d, camera, grid, truncation, pixel, c) for p, d, c in parts]
+    low, high = (np.concatenate([box[k] for box in boxes]) for k in range(2))
+    return blocks_of_keys(_box_keys(low, high, grid), grid)
+
+
+def _band_boxes(p, d, camera, grid, truncation, pixel, contracted):
+    """Boxes (low, high), each [P, 3] in grid units, holding the bands around points p [P, 3]
+    along d [P, 3]; `contracted=False` treats space as the unit ball's (straight, no bend)."""
+    distance = np.linalg.norm(p - camera.centre, axis=1)
+    if not contracted:
+        centre = (p - grid.lo) / grid.voxel
+        grow = np.abs(d) * (truncation / grid.voxel)
+        grow += (1e-3 + (distance + truncation) * pixel / grid.voxel)[:, None]
+        return centre - grow, centre + grow
+    front, back = (_band_length(p, d, sign * truncation) for sign in (-1.0, 1.0))
+    # A pixel's frustum is `pixel * depth` wide, and `contract` widens nothing by more than
+    # (2 - 1/r) / r <= 2 / r beyond radius r: two bounds on its contracted width.
+    near = np.maximum(np.linalg.norm(p, axis=1) - front, 1.0)
+    centre = np.linalg.norm(camera.centre)
+    width = np.minimum((distance + back) * (2.0 - 1.0 / near) / near, 2.0 * (1.0 + centre / near))
+    pad = (_BEND_VOXELS + width * pixel / grid.voxel)[:, None]
+    ends = [(contract(p + d * s[:, None]) - grid.lo) / grid.voxel for s in (-front, back)]
+    middle = (contract(p) - grid.lo) / grid.voxel
+    low = np.minimum(np.minimum(ends[0], ends[1]), middle) - pad
+    high = np.maximum(np.maximum(ends[0], ends[1]), middle) + pad
+    return low, high
+
+
+def _band_length(points: np.ndarray, dirs: np.ndarray, chord: float) -> np.ndarray:
+    """[P] the world distance along each ray (forwards for chord > 0, backwards for < 0) whose
+    end lies |chord| from the start in contracted space: the local scale's estimate refined by
+    two secant steps (exact inside the unit ball)."""
+    start = contract(points)
+    length = abs(chord) / contraction_scale(points, dirs)
+    for _ in range(2):
+        end = contract(points + np.sign(chord) * length[:, None] * dirs)
+        length = length * abs(chord) / np.maximum(np.linalg.norm(end - start, axis=-1), 1e-12)
+    return length
+
+
+_MAX_SPAN = 4  # blocks a box may span along an axis
+
+
+def _box_keys(low: np.ndarray, high: np.ndarray, grid: BlockGrid) -> np.ndarray:
+    """Sorted unique keys of the blocks that boxes [low, high] ([P, 3] grid units) overlap,
+    the boxes clipped to the grid (those wholly outside it dropped). Boxes are first reduced to
+    distinct (first block, span) codes, as neighbouring pixels give nearly the same box."""
+    n, b = grid.blocks_per_axis, grid.block_cells
+    low = np.floor(low / b).astype(np.int64)
+    high = np.floor(high / b).astype(np.int64)
+    if len(low) and (low.min() < 0 or high.max() >= n):
+        outside = (high < 0) | (low >= n)
+        inside = ~(outside[:, 0] | outside[:, 1] | outside[:, 2])
+        low, high = np.clip(low[inside], 0, n - 1), np.clip(high[inside], 0, n - 1)
+    span = high - low
+    if len(span) and span.max() >= _MAX_SPAN:
+        raise InputError(
+            f"the depth map is too coarse for this grid: a pixel's truncation band spans more "
+            f"than {_MAX_SPAN} blocks of {b} voxels; render depth maps with more pixels, or use "
+            f"larger blocks or a coarser grid"
+        )
+    m = _MAX_SPAN
+    codes = (block_keys(low, grid) * m + span[:, 0]) * m * m + span[:, 1] * m + span[:, 2]
+    codes = unique_keys(codes[np.r_[True, codes[1:] != codes[:-1]]])  # raster neighbours repeat
+    first, code = np.divmod(codes, m**3)
+    keys = []
+    for value in np.unique(code):  # one of at most m^3 spans
+        sx, sy, sz = value // (m * m), (value // m) % m, value % m
+        offsets = (np.arange(sx + 1)[:, None, None] * n + np.arange(sy + 1)[:, None]) * n
+        offsets = (offsets + np.arange(sz + 1)).ravel()
+        keys.append((first[code == value][:, None] + offsets).ravel())
+    return unique_keys(np.concatenate(keys) if keys else np.zeros(0, np.int64))
+
+
+def unique_keys(keys: np.ndarray) -> np.ndarray:
+    """Sorted unique int64 keys; a bitmap over their range when it is small (faster than a sort)."""
+    if len(keys) == 0:
+        return keys
+    low, high = int(keys.min()), int(keys.max())
+    if high - low > 16 * len(keys):
+        return np.unique(keys)
+    marks = np.zeros(high - low + 1, bool)
+    marks[keys - low] = True
+    return np.flatnonzero(marks) + low

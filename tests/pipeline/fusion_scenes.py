@@ -1,0 +1,39 @@
+"""Small scenes for the fusion tests: cameras around a target, and Embree depth maps."""
+
+import numpy as np
+import trimesh
+
+from pipeline.cameras import Camera, look_at
+from pipeline.raycast import RayCaster
+from pipeline.rays import camera_rays
+
+
+def orbit(views, width, height, radius=2.5, elevations=(-50, 0, 50), target=(0, 0, 0), fov=60):
+    """Cameras around `target` looking at it, the elevation cycling through `elevations`."""
+    focal = 0.5 * width / np.tan(np.radians(fov / 2))
+    target = np.asarray(target, float)
+    cameras = []
+    for k in range(views):
+        azimuth = 2 * np.pi * k / views + 0.3
+        up = np.radians(elevations[k % len(elevations)])
+        out = np.array([np.cos(up) * np.cos(azimuth), np.cos(up) * np.sin(azimuth), np.sin(up)])
+        c2w = look_at(target + radius * out, target)
+        cameras.append(Camera(focal, focal, width / 2, height / 2, width, height, c2w))
+    return cameras
+
+
+def depth_maps(mesh: trimesh.Trimesh, cameras) -> list[np.ndarray]:
+    """z-depth of the first hit per pixel centre (inf where the ray misses)."""
+    caster = RayCaster(mesh.vertices, mesh.faces)
+    out = []
+    for camera in cameras:
+        origins, dirs = camera_rays(camera)
+        t = caster.cast(origins.reshape(-1, 3), dirs.reshape(-1, 3)).t
+        z = t * (dirs.reshape(-1, 3) @ camera.forward)
+        out.append(z.reshape(camera.height, camera.width).astype(np.float64))
+    return out
+
+
+def sphere() -> trimesh.Trimesh:
+    """The sphere of radius 0.5 at the origin."""
+    return trimesh.creation.icosphere(subdivisions=4, radius=0.5)
