@@ -50,6 +50,9 @@ SETTINGS = [
     "field.batch_rays=256",
     "field.checkpoint_every=50",
     "field.log_every=50",
+    "mesh.resolution=97",
+    "mesh.block_cells=32",
+    "mesh.visibility_stride=2",
 ]
 
 
@@ -165,7 +168,7 @@ def test_the_baked_mesh_is_the_photographed_sphere(job):
     assert len(faces) > 1000
     assert np.mean(np.abs(radius - 0.5) < 0.05) > 0.9  # the true sphere has radius 0.5
     figures = job["result"].figures
-    assert figures["grid"]["blocks_evaluated"] < figures["grid"]["blocks_total"]
+    assert figures["grid"]["points_share_of_dense"] < 0.5  # block-sparse
     assert figures["mesh"]["faces"] == len(faces)
     assert figures["mesh"]["seen_cells"] <= figures["mesh"]["cells_after_growing"]
 
@@ -243,7 +246,7 @@ def test_progress_reaches_the_caller(job):
     assert any(0 < f < 1 for f in fractions) and field_events[-1].status == "ran"
     assert any(e.message.startswith("step 150/150") for e in field_events)
     assert {e.status for e in job["events"] if e.stage == "simplify"} == {"not built"}
-    assert any("region growing" in e.message for e in job["events"] if e.stage == "mesh")
+    assert any("faces" in e.message for e in job["events"] if e.stage == "mesh")
 
 
 def test_second_run_skips_complete_stages(job):
