@@ -32,9 +32,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import resource
-import subprocess
 import sys
 import tempfile
 import time
@@ -46,8 +43,8 @@ from scipy.spatial import cKDTree
 
 from pipeline.block_grid import BlockGrid
 from pipeline.cameras import Camera, look_at
-from pipeline.raycast import RayCaster
-from pipeline.rays import camera_rays
+from pipeline.raycast import z_depth_maps
+from workers.benchmark_process import machine, peak_rss_bytes, rss_bytes, run_case
 
 PEERS = ("open3d", "open3d_vbg")
 TRUNCATION_VOXELS = 3.0
@@ -102,18 +99,6 @@ def orbit_cameras(views: int, width: int, height: int) -> list[Camera]:
     return cameras
 
 
-def render_depths(mesh: trimesh.Trimesh, cameras: list[Camera]) -> np.ndarray:
-    """[V, H, W] float32 z-depth of the first hit through each pixel centre; +inf on a miss."""
-    caster = RayCaster(mesh.vertices, mesh.faces)
-    depths = []
-    for camera in cameras:
-        origins, dirs = camera_rays(camera)
-        t = caster.cast(origins.reshape(-1, 3), dirs.reshape(-1, 3)).t
-        z = t * (dirs.reshape(-1, 3) @ camera.forward)
-        depths.append(z.reshape(camera.height, camera.width).astype(np.float32))
-    return np.stack(depths)
-
-
 def benchmark_fusion(
     views: int = 50,
     width: int = 640,
@@ -136,7 +121,7 @@ def benchmark_fusion(
         folder = Path(tmp)
         np.savez(
             folder / "input.npz",
-            depths=render_depths(scene, cameras),
+            depths=z_depth_maps(scene.vertices, scene.faces, cameras),
             c2w=np.stack([c.c2w for c in cameras]),
             intrinsics=np.array([cameras[0].fx, cameras[0].fy, cameras[0].cx, cameras[0].cy]),
             resolution=resolution,
@@ -163,7 +148,7 @@ def benchmark_fusion(
         row["thin_recall"] = recall(mesh, thin, grid.voxel, samples)
     return {
         "bench": "fusion",
-        "machine": _machine(),
+        "machine": machine(),
         "config": {
             "views": views,
             "image": [width, height],
@@ -235,31 +220,8 @@ def _ratios(rows: list[dict], meshes: dict, case: str, voxel: float, samples: in
 
 
 def _run_case(impl: str, folder: Path, timeout_s: float) -> dict:
-    command = [sys.executable, "-m", "workers.fusion_benchmark", impl, str(folder)]
     env = {**os.environ, **PEER_ENV} if impl != "kiln" else None
-    done = subprocess.run(
-        command, capture_output=True, text=True, timeout=timeout_s, check=False, env=env
-    )
-    if done.returncode != 0:
-        raise RuntimeError(f"bench fusion case {impl} failed:\n{done.stderr[-3000:]}")
-    return json.loads(done.stdout.strip().splitlines()[-1])
-
-
-def _machine() -> dict:
-    return {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "cpus": os.cpu_count(),
-    }
-
-
-def _rss_bytes() -> int:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-
-
-def _peak_rss_bytes() -> int:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    return run_case("workers.fusion_benchmark", [impl, str(folder)], timeout_s, env)
 
 
 # -- the cases, each in its own process ---------------------------------------------------------
@@ -284,7 +246,7 @@ def _kiln_case(folder: Path) -> dict:
         if done % len(cameras) == 0:
             passes.append(time.perf_counter())
 
-    baseline = _rss_bytes()
+    baseline = rss_bytes()
     start = time.perf_counter()
     volume = fuse_depth_maps(depths, cameras, grid, params, progress)
     middle = time.perf_counter()
@@ -319,7 +281,7 @@ def _open3d_case(folder: Path) -> dict:
         sdf_trunc=TRUNCATION_VOXELS * grid.voxel,
         color_type=o3d.pipelines.integration.TSDFVolumeColorType.NoColor,
     )
-    baseline = _rss_bytes()
+    baseline = rss_bytes()
     start = time.perf_counter()
     for depth, camera in zip(depths, cameras, strict=True):
         image = o3d.geometry.Image(np.where(np.isfinite(depth), depth, 0).astype(np.float32))
@@ -357,7 +319,7 @@ def _open3d_vbg_case(folder: Path) -> dict:
         block_count=20_000,  # the hash map's initial capacity; it grows when full
         device=o3c.Device("CPU:0"),
     )
-    baseline = _rss_bytes()
+    baseline = rss_bytes()
     start = time.perf_counter()
     for depth, camera in zip(depths, cameras, strict=True):
         extrinsic = o3c.Tensor(np.vstack([camera.w2c, [0, 0, 0, 1]]) @ shift)
@@ -382,7 +344,7 @@ def _version(o3d) -> dict:
 
 
 def _report(folder, impl, integrate_s, extract_s, baseline, vertices, faces) -> dict:
-    peak = _peak_rss_bytes()
+    peak = peak_rss_bytes()
     np.savez(folder / f"{impl}.npz", vertices=vertices, faces=faces)
     views = len(np.load(folder / "input.npz")["c2w"])
     return {

@@ -17,9 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import resource
-import subprocess
 import sys
 import time
 
@@ -27,6 +24,7 @@ import numpy as np
 
 from pipeline.analytic_sdf import Torus
 from pipeline.block_grid import BlockGrid
+from workers.benchmark_process import machine, peak_rss_bytes, rss_bytes, run_case
 
 FIELD = Torus((0.0123, -0.0311, 0.0217), 1.1, 0.5)
 BLOCK_CELLS = 64
@@ -50,7 +48,7 @@ def benchmark_mesh(resolutions=(256, 512, 1024, 2048), dense_max: int = DENSE_MA
                 )
     return {
         "bench": "mesh",
-        "machine": _machine(),
+        "machine": machine(),
         "config": {
             "field": repr(FIELD),
             "grid": "[-2, 2]^3, R points per axis",
@@ -64,28 +62,7 @@ def benchmark_mesh(resolutions=(256, 512, 1024, 2048), dense_max: int = DENSE_MA
 
 
 def _run_case(impl: str, resolution: int) -> dict:
-    command = [sys.executable, "-m", "workers.mesh_benchmark", impl, str(resolution)]
-    done = subprocess.run(command, capture_output=True, text=True, timeout=3600, check=False)
-    if done.returncode != 0:
-        raise RuntimeError(f"bench mesh case {impl} {resolution} failed:\n{done.stderr[-3000:]}")
-    return json.loads(done.stdout.strip().splitlines()[-1])
-
-
-def _machine() -> dict:
-    return {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "cpus": os.cpu_count(),
-    }
-
-
-def _rss_bytes() -> int:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-
-
-def _peak_rss_bytes() -> int:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    return run_case("workers.mesh_benchmark", [impl, str(resolution)], timeout_s=3600)
 
 
 def _kiln_case(resolution: int) -> dict:
@@ -96,11 +73,11 @@ def _kiln_case(resolution: int) -> dict:
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     worker_baseline = _start_workers(ray, 2)
     grid = BlockGrid(resolution, BLOCK_CELLS)
-    driver_baseline = _rss_bytes()
+    driver_baseline = rss_bytes()
     start = time.perf_counter()
     vertices, faces, stats = mesh_field(FIELD, grid)
     seconds = time.perf_counter() - start
-    driver_peak, worker_peak = _peak_rss_bytes(), stats.worker_peak_rss
+    driver_peak, worker_peak = peak_rss_bytes(), stats.worker_peak_rss
     workers_growth = sum(worker_peak[pid] - worker_baseline.get(pid, 0) for pid in worker_peak)
     ray.shutdown()
     figures = stats.as_dict() | {
@@ -121,7 +98,7 @@ def _start_workers(ray, count: int) -> dict[int, int]:
         import workers.block_meshing  # noqa: F401  (the task's imports, as the real tasks have)
 
         time.sleep(pause)
-        return os.getpid(), _rss_bytes()
+        return os.getpid(), rss_bytes()
 
     return dict(ray.get([rss.remote(1.0) for _ in range(count)]))
 
@@ -130,7 +107,7 @@ def _skimage_case(resolution: int) -> dict:
     from skimage.measure import marching_cubes
 
     grid = BlockGrid(resolution, BLOCK_CELLS)
-    baseline = _rss_bytes()
+    baseline = rss_bytes()
     start = time.perf_counter()
     values = np.empty((resolution,) * 3, np.float32)
     jk = np.stack(np.meshgrid(np.arange(resolution), np.arange(resolution), indexing="ij"), -1)
@@ -139,7 +116,7 @@ def _skimage_case(resolution: int) -> dict:
         values[i] = FIELD(grid.coords(index).reshape(-1, 3)).reshape(resolution, resolution)
     vertices, faces, _, _ = marching_cubes(values, 0.0)
     seconds = time.perf_counter() - start
-    peak = _peak_rss_bytes()
+    peak = peak_rss_bytes()
     return _row("skimage", resolution, seconds, peak, peak - baseline, vertices, faces) | {
         "points_evaluated": resolution**3
     }

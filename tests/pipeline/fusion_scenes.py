@@ -4,8 +4,7 @@ import numpy as np
 import trimesh
 
 from pipeline.cameras import Camera, look_at
-from pipeline.raycast import RayCaster
-from pipeline.rays import camera_rays
+from pipeline.raycast import z_depth_maps
 
 
 def orbit(views, width, height, radius=2.5, elevations=(-50, 0, 50), target=(0, 0, 0), fov=60):
@@ -23,15 +22,8 @@ def orbit(views, width, height, radius=2.5, elevations=(-50, 0, 50), target=(0, 
 
 
 def depth_maps(mesh: trimesh.Trimesh, cameras) -> list[np.ndarray]:
-    """z-depth of the first hit per pixel centre (inf where the ray misses)."""
-    caster = RayCaster(mesh.vertices, mesh.faces)
-    out = []
-    for camera in cameras:
-        origins, dirs = camera_rays(camera)
-        t = caster.cast(origins.reshape(-1, 3), dirs.reshape(-1, 3)).t
-        z = t * (dirs.reshape(-1, 3) @ camera.forward)
-        out.append(z.reshape(camera.height, camera.width).astype(np.float64))
-    return out
+    """z-depth of the first hit per pixel centre (inf where the ray misses), float64."""
+    return [d.astype(np.float64) for d in z_depth_maps(mesh.vertices, mesh.faces, cameras)]
 
 
 def sphere() -> trimesh.Trimesh:
