@@ -198,7 +198,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "final_samples": 32,
             "beta_1": (0.01, 0.003),
         },
-        "mesh": {"resolution": 512},
+        "mesh": {"resolution": 512, "visibility_stride": 2},
     },
     "standard": {},
     "paper": {
