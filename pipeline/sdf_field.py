@@ -14,7 +14,8 @@ initialisation of SAL / VolSDF, for a hash-grid field): f0 = |z| - r0, a ball; f
 scenes the union with a dome beyond |z| = r1 (min(|z| - r0, r1 - |z|)), so that rays towards
 the background also start on a surface.
 
-Params are a dict pytree: {"grid": hash tables, "sdf": MLP, "diffuse": MLP, "specular": MLP};
+Params are a dict pytree: {"grid": hash tables, "sdf": MLP without biases (init_sdf_mlp),
+"diffuse": MLP, "specular": MLP};
 `SdfFieldSpec` holds the static shapes (hashable, so it can be a jit static argument).
 """
 
@@ -32,7 +33,7 @@ from pipeline.hash_encoding import (
     feature_dim,
     init_hash_tables,
 )
-from pipeline.mlp import apply_mlp, init_mlp
+from pipeline.mlp import Params, apply_mlp, init_mlp
 from pipeline.spherical_harmonics import sh_encode
 
 
@@ -56,7 +57,7 @@ def init_sdf_field(key, spec: SdfFieldSpec) -> dict:
     k_grid, k_sdf, k_diff, k_spec = jax.random.split(key, 4)
     out = 1 + (spec.bottleneck if spec.colour else 0)
     sizes = (feature_dim(spec.grid), *([spec.hidden] * spec.depth), out)
-    params = {"grid": init_hash_tables(k_grid, spec.grid), "sdf": init_mlp(k_sdf, sizes, 1e-3)}
+    params = {"grid": init_hash_tables(k_grid, spec.grid), "sdf": init_sdf_mlp(k_sdf, sizes)}
     if spec.colour:
         directional = spec.sh_degree**2 + 1  # reflected direction's SH, and n . d
         params["diffuse"] = init_mlp(k_diff, (spec.bottleneck, spec.colour_hidden, 3))
@@ -66,10 +67,31 @@ def init_sdf_field(key, spec: SdfFieldSpec) -> dict:
     return params
 
 
+def init_sdf_mlp(key, sizes) -> Params:
+    """The SDF MLP's layers: weights only, the output layer near zero (a small residual).
+
+    No biases (as Instant-NGP's fully fused MLPs). The hash features start near zero, so a
+    bias would add the same amount to f everywhere, and Adam moves a parameter at its full
+    step size however small its gradient: on an unbounded scene the rays whose surface is
+    nearer than the far dome (the ground) outvote the sky's rays on that one shared offset,
+    the ball grows, the dome closes in past the cameras, and every ray then ends at the near
+    plane. Without biases the residual is a function of the grid's features alone, zero where
+    they are zero, so f changes where the hash grid changes: locally.
+    """
+    return [{"w": layer["w"]} for layer in init_mlp(key, sizes, 1e-3)]
+
+
+def apply_sdf_mlp(layers: Params, x: jnp.ndarray) -> jnp.ndarray:
+    """[..., in] -> [..., out]: swish hidden layers, linear output, no biases."""
+    for layer in layers[:-1]:
+        x = jax.nn.swish(x @ layer["w"])
+    return x @ layers[-1]["w"]
+
+
 def sdf_and_features(params: dict, spec: SdfFieldSpec, z: jnp.ndarray):
     """f [...] and the geometry feature [..., bottleneck] (empty for a proposal field)."""
     # The hash grid clamps to [0, 1]^3 itself (per axis, gradient 0 along a clamped axis).
-    out = apply_mlp(params["sdf"], encode(params["grid"], (z + 2.0) / 4.0, spec.grid))
+    out = apply_sdf_mlp(params["sdf"], encode(params["grid"], (z + 2.0) / 4.0, spec.grid))
     return _initial_sdf(z, spec) + out[..., 0], out[..., 1:]
 
 
@@ -93,7 +115,7 @@ def sdf_with_gradient(params: dict, spec: SdfFieldSpec, z: jnp.ndarray):
     differentiates it w.r.t. the tables with a first-order pass (several times cheaper on CPU).
     """
     encoded, jacobian = encode_with_jacobian(params["grid"], (z + 2.0) / 4.0, spec.grid)
-    out, mlp_vjp = jax.vjp(lambda e: apply_mlp(params["sdf"], e), encoded)
+    out, mlp_vjp = jax.vjp(lambda e: apply_sdf_mlp(params["sdf"], e), encoded)
     (d_encoded,) = mlp_vjp(jnp.zeros_like(out).at[..., 0].set(1.0))
     # The grid input is (z + 2) / 4, hence the 1/4; the Jacobian is 0 along clamped axes.
     grid_grad = 0.25 * jnp.einsum("...k,...ki->...i", d_encoded, jacobian)

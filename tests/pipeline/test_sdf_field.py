@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 from scipy.stats import laplace
 
 from pipeline.hash_encoding import HashGridSpec
@@ -87,3 +88,30 @@ def test_gradient_matches_autodiff_after_training_like_perturbation():
     np.testing.assert_allclose(grad, autodiff, rtol=1e-3, atol=1e-3)
     np.testing.assert_allclose(f, sdf_and_features(params, spec, z)[0], rtol=1e-5, atol=1e-6)
     assert float(jnp.max(jnp.abs(grad - grad.mean(0)))) > 0.1  # the grid term is not negligible
+
+
+def test_a_pull_on_one_region_leaves_a_distant_one_alone():
+    """Adam steps that lower f near one point barely move f across the field: the SDF MLP has
+    no bias, a parameter that would shift f everywhere at Adam's full step size (on an
+    unbounded scene that closed the far dome in on the cameras)."""
+    spec = SdfFieldSpec(SPEC.grid, shell_radius=1.9)
+    params = init_sdf_field(jax.random.PRNGKey(0), spec)
+    near = jnp.array([1.0, 0.0, 0.0]) + 0.05 * jax.random.normal(jax.random.PRNGKey(1), (64, 3))
+    far = jnp.array([-1.0, 0.0, 0.0]) + 0.05 * jax.random.normal(jax.random.PRNGKey(2), (64, 3))
+    optimizer = optax.adam(1e-2, b1=0.9, b2=0.99, eps=1e-15)  # as the field's training
+    state = optimizer.init(params)
+
+    def loss(p):
+        return jnp.mean(sdf_and_features(p, spec, near)[0])
+
+    @jax.jit
+    def step(p, s):
+        updates, s = optimizer.update(jax.grad(loss)(p), s, p)
+        return optax.apply_updates(p, updates), s
+
+    before = sdf_and_features(params, spec, far)[0]
+    for _ in range(30):
+        params, state = step(params, state)
+    assert float(loss(params)) < float(jnp.mean(jnp.linalg.norm(near, axis=-1) - 0.5)) - 0.2
+    moved = jnp.abs(sdf_and_features(params, spec, far)[0] - before)
+    assert float(jnp.max(moved)) < 0.02
