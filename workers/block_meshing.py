@@ -21,6 +21,7 @@ import ray
 from pipeline.block_grid import BlockGrid, ScalarField, evaluate_block, surface_blocks
 from pipeline.block_marching_cubes import BlockMesh, march_block, weld_blocks
 from pipeline.errors import TransientError
+from workers.task_fan_out import fan_out
 
 
 @dataclass
@@ -108,43 +109,29 @@ def mesh_field(
     start = time.perf_counter()
     blocks = surface_blocks(fn, grid, lipschitz, level)
     batches = [blocks[i : i + blocks_per_task] for i in range(0, len(blocks), blocks_per_task)]
-    if max_in_flight is None:
-        max_in_flight = 2 * max(1, int(ray.available_resources().get("CPU", 1)))
     stats = MeshingStats(blocks_total=grid.num_blocks, blocks_active=len(blocks))
     fn_ref = ray.put(fn)
     # Welded in batch order, whatever order the tasks finish in: the same mesh every run.
     meshes: list[BlockMesh | None] = [None] * len(batches)
-    pending, done = {}, 0
-    for number, batch in enumerate(batches):
-        if len(pending) >= max_in_flight:
-            done += _wait_one(pending, meshes, stats)
-            _report(progress, done, len(batches))
-        task = _mesh_blocks_task.remote(fn_ref, grid, batch, level, lipschitz, sub_cells)
-        pending[task] = number
-    while pending:
-        done += _wait_one(pending, meshes, stats)
-        _report(progress, done, len(batches))
+
+    def collect(call, r: dict) -> None:
+        # A copy, so the object store's buffer is released now rather than at the end.
+        m = r["mesh"]
+        meshes[call[0]] = BlockMesh(m.vertices.copy(), m.faces.copy(), m.edge_keys.copy())
+        stats.points_evaluated += r["points"]
+        stats.blocks_with_faces += r["with_faces"]
+        stats.tasks += 1
+        stats.task_seconds += r["seconds"]
+        pid = r["pid"]
+        stats.worker_peak_rss[pid] = max(stats.worker_peak_rss.get(pid, 0), r["peak_rss"])
+
+    fan_out(
+        enumerate(batches),
+        lambda call: _mesh_blocks_task.remote(fn_ref, grid, call[1], level, lipschitz, sub_cells),
+        collect,
+        max_in_flight,
+        progress,
+    )
     vertices, faces = weld_blocks(meshes)
     stats.wall_seconds = time.perf_counter() - start
     return vertices, faces, stats
-
-
-def _wait_one(pending: dict, meshes: list, stats: MeshingStats) -> int:
-    """Wait for one task of `pending` ({ref: batch number}) and file its result."""
-    (ref,), _ = ray.wait(list(pending), num_returns=1)
-    number = pending.pop(ref)
-    r = ray.get(ref)
-    # A copy, so the object store's buffer is released now rather than at the end.
-    mesh = r["mesh"]
-    meshes[number] = BlockMesh(mesh.vertices.copy(), mesh.faces.copy(), mesh.edge_keys.copy())
-    stats.points_evaluated += r["points"]
-    stats.blocks_with_faces += r["with_faces"]
-    stats.tasks += 1
-    stats.task_seconds += r["seconds"]
-    stats.worker_peak_rss[r["pid"]] = max(stats.worker_peak_rss.get(r["pid"], 0), r["peak_rss"])
-    return 1
-
-
-def _report(progress, done: int, total: int) -> None:
-    if progress is not None:
-        progress(done, total)

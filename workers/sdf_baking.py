@@ -17,7 +17,7 @@ import io
 import os
 import resource
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,6 +33,7 @@ from pipeline.region_growing import Block, CellMasks
 from pipeline.sdf_rendering import FieldSpecs
 from pipeline.visibility_mask import visible_cells
 from workers.artifact_store import open_store
+from workers.task_fan_out import fan_out
 
 Progress = Callable[[int, int], None] | None
 _RETRY = {"max_retries": 3, "retry_exceptions": [TransientError]}
@@ -72,31 +73,6 @@ def _stamp(start: float, **out) -> dict:
     }
 
 
-def fan_out(calls: Iterable, submit, on_result, max_in_flight: int, progress: Progress) -> None:
-    """Submit `submit(call)` for each call, at most `max_in_flight` pending, and hand each
-    result to `on_result` as it arrives."""
-    calls = list(calls)
-    pending, done = [], 0
-    for call in calls:
-        if len(pending) >= max_in_flight:
-            finished, pending = ray.wait(pending, num_returns=1)
-            on_result(ray.get(finished[0]))
-            done += 1
-            if progress:
-                progress(done, len(calls))
-        pending.append(submit(call))
-    while pending:
-        finished, pending = ray.wait(pending, num_returns=1)
-        on_result(ray.get(finished[0]))
-        done += 1
-        if progress:
-            progress(done, len(calls))
-
-
-def default_in_flight() -> int:
-    return 2 * max(1, int(ray.cluster_resources().get("CPU", 1)))
-
-
 # --- visibility ---------------------------------------------------------------------------
 
 
@@ -125,7 +101,7 @@ def visibility_on_ray(
     batches = [cameras[i : i + views_per_task] for i in range(0, len(cameras), views_per_task)]
     figures, found = TaskFigures(), []
 
-    def collect(result):
+    def collect(_, result):
         figures.add(result)
         found.append(result["cells"])
 
@@ -141,7 +117,7 @@ def visibility_on_ray(
             config.visibility_stride,
         ),
         collect,
-        default_in_flight(),
+        None,
         progress,
     )
     cells = np.unique(np.concatenate(found), axis=0) if found else np.zeros((0, 3), np.int32)
@@ -197,7 +173,7 @@ def evaluate_on_ray(
     index: dict[Block, str] = {}
     figures = TaskFigures()
 
-    def collect(result):
+    def collect(_, result):
         figures.add(result)
         index.update({tuple(b): result["key"] for b in result["blocks"]})
 
@@ -207,7 +183,7 @@ def evaluate_on_ray(
             fn_ref, grid, item[1], config, store_url, f"{prefix}batch_{item[0]:06d}.npz"
         ),
         collect,
-        default_in_flight(),
+        None,
         progress,
     )
     return index, figures
@@ -245,7 +221,7 @@ class StoreMesher:
                 by_key.setdefault(self.index[block], {})[block] = mask
         out: dict[Block, BlockMesh] = {}
 
-        def collect(result):
+        def collect(_, result):
             self.figures.add(result)
             out.update(result["meshes"])
 
@@ -253,7 +229,7 @@ class StoreMesher:
             by_key.items(),
             lambda item: _mesh_task.remote(self.grid, self.store_url, item[0], item[1], self.level),
             collect,
-            default_in_flight(),
+            None,
             None,
         )
         return out
