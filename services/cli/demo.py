@@ -22,8 +22,8 @@ def add_parser(subparsers) -> None:
         "mesh) and run a reconstruction job on the photos with every stage built so far "
         "(ingest, poses with COLMAP, field, grid, mesh) as Ray tasks on a local Ray. Prints "
         "the per-stage time table and checks the recovered cameras against the true ones. "
-        "At the default `preview` preset this takes about 15 minutes on 2 CPU cores; "
-        "`--preset tiny` about 3.",
+        "At the default `preview` preset the field alone takes 10-17 minutes on 2 CPU "
+        "cores; `--preset tiny` takes about 4 minutes in all.",
     )
     parser.add_argument(
         "--out",
