@@ -151,6 +151,39 @@ class MeshConfig(StrictModel):
     region_growing_iterations: int = Field(32, ge=0, le=256)
 
 
+class SimplifyConfig(StrictModel):
+    """Post-processing of the baked mesh: quadric decimation, camera culling, vertex order.
+
+    BakedSDF only reorders; BOG decimates, then culls (in that order: simplifiers are not robust
+    to the holes culling makes), then reorders.
+    """
+
+    ratio: float | None = Field(
+        None, gt=0.0, le=1.0, description="fraction of faces to keep; none: no decimation"
+    )
+    target_faces: int | None = Field(
+        None, ge=1, description="face count to decimate to (overrides ratio)"
+    )
+    chunk_faces: int = Field(
+        2_000_000, ge=10_000, description="larger meshes are decimated in chunks on Ray"
+    )
+    cull: bool = Field(False, description="drop faces no training camera sees")
+    cull_rings: int = Field(
+        1, ge=0, le=8, description="one-ring dilations of the seen faces kept by culling"
+    )
+
+
+class AppearanceConfig(StrictModel):
+    """Fitting the real-time appearance to the training photos (BakedSDF 3-4)."""
+
+    steps: int = Field(20_000, ge=1, description="optimiser steps (BakedSDF: 150,000)")
+    batch_pixels: int = Field(16_384, ge=64, description="training pixels per step")
+    lr_init: float = Field(1e-2, gt=0, description="log-linear decay from here ...")
+    lr_final: float = Field(1e-4, gt=0, description="... to here at the last step")
+    weight_decay: float = Field(0.1, ge=0, description="decoupled (AdamW) weight decay")
+    log_every: int = Field(500, ge=1)
+
+
 class ReconstructionConfig(StrictModel):
     """Everything a reconstruction job needs; `preset` records which preset it came from."""
 
@@ -162,6 +195,8 @@ class ReconstructionConfig(StrictModel):
     data: DataConfig = DataConfig()
     field: FieldConfig = FieldConfig()
     mesh: MeshConfig = MeshConfig()
+    simplify: SimplifyConfig = SimplifyConfig()
+    appearance: AppearanceConfig = AppearanceConfig()
 
 
 # Each preset is a set of overrides on the base config (design.md, "Presets").
@@ -183,6 +218,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "log_every": 50,
         },
         "mesh": {"resolution": 128, "block_cells": 32, "visibility_stride": 2},
+        "appearance": {"steps": 300, "batch_pixels": 4096, "log_every": 50},
     },
     "preview": {
         "ingest": {"max_image_size": 800},
@@ -199,12 +235,14 @@ PRESETS: dict[str, dict[str, Any]] = {
             "beta_1": (0.01, 0.003),
         },
         "mesh": {"resolution": 512, "visibility_stride": 2},
+        "appearance": {"steps": 3000, "batch_pixels": 8192},
     },
     "standard": {},
     "paper": {
         "ingest": {"max_image_size": 1920},
         "poses": {"max_num_features": 16384},
         "mesh": {"resolution": 2048},
+        "appearance": {"steps": 150_000, "lr_init": 1e-3, "lr_final": 1e-5},
     },
 }
 

@@ -21,8 +21,6 @@ import numpy as np
 from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
 
-from pipeline.rays import camera_rays
-
 # embreex reports a miss as tfar left at its initial value.
 _FAR = np.float32(1e37)
 
@@ -141,16 +139,3 @@ def _ray_arrays(origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray
 
 def _no_hits() -> RayHits:
     return RayHits(np.zeros(0, np.int32), np.zeros((0, 3), np.float32), np.zeros(0, np.float32))
-
-
-def z_depth_maps(vertices: np.ndarray, faces: np.ndarray, cameras) -> np.ndarray:
-    """[V, H, W] float32 depth along each camera's z axis of the first hit through every pixel
-    centre; +inf where the ray misses. All cameras must share one image size."""
-    caster = RayCaster(vertices, faces)
-    depths = []
-    for camera in cameras:
-        origins, dirs = camera_rays(camera)
-        t = caster.cast(origins.reshape(-1, 3), dirs.reshape(-1, 3)).t
-        z = t * (dirs.reshape(-1, 3) @ camera.forward)
-        depths.append(z.reshape(camera.height, camera.width).astype(np.float32))
-    return np.stack(depths)

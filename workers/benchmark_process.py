@@ -42,3 +42,20 @@ def run_case(module: str, args: list[str], timeout_s: float, env: dict | None = 
     if done.returncode != 0:
         raise RuntimeError(f"{' '.join(command)} failed:\n{done.stderr[-3000:]}")
     return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def start_ray_workers(count: int, module: str) -> dict[int, int]:
+    """Bring up `count` Ray worker processes (tasks that overlap in time), each having
+    imported `module` as the real tasks will, before a case starts its clock; {pid: RSS}."""
+    import importlib
+    import time
+
+    import ray
+
+    @ray.remote(num_cpus=1)
+    def rss(pause: float) -> tuple[int, int]:
+        importlib.import_module(module)
+        time.sleep(pause)
+        return os.getpid(), rss_bytes()
+
+    return dict(ray.get([rss.remote(1.0) for _ in range(count)]))

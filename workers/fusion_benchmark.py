@@ -43,7 +43,7 @@ from scipy.spatial import cKDTree
 
 from pipeline.block_grid import BlockGrid
 from pipeline.cameras import Camera, look_at
-from pipeline.raycast import z_depth_maps
+from pipeline.rasteriser import depth_maps
 from workers.benchmark_process import machine, peak_rss_bytes, rss_bytes, run_case
 
 PEERS = ("open3d", "open3d_vbg")
@@ -121,7 +121,7 @@ def benchmark_fusion(
         folder = Path(tmp)
         np.savez(
             folder / "input.npz",
-            depths=z_depth_maps(scene.vertices, scene.faces, cameras),
+            depths=depth_maps(scene.vertices, scene.faces, cameras),
             c2w=np.stack([c.c2w for c in cameras]),
             intrinsics=np.array([cameras[0].fx, cameras[0].fy, cameras[0].cx, cameras[0].cy]),
             resolution=resolution,

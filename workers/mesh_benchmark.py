@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 
@@ -24,7 +23,13 @@ import numpy as np
 
 from pipeline.analytic_sdf import Torus
 from pipeline.block_grid import BlockGrid
-from workers.benchmark_process import machine, peak_rss_bytes, rss_bytes, run_case
+from workers.benchmark_process import (
+    machine,
+    peak_rss_bytes,
+    rss_bytes,
+    run_case,
+    start_ray_workers,
+)
 
 FIELD = Torus((0.0123, -0.0311, 0.0217), 1.1, 0.5)
 BLOCK_CELLS = 64
@@ -71,7 +76,7 @@ def _kiln_case(resolution: int) -> dict:
     from workers.block_meshing import mesh_field
 
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    worker_baseline = _start_workers(ray, 2)
+    worker_baseline = start_ray_workers(2, "workers.block_meshing")
     grid = BlockGrid(resolution, BLOCK_CELLS)
     driver_baseline = rss_bytes()
     start = time.perf_counter()
@@ -88,19 +93,6 @@ def _kiln_case(resolution: int) -> dict:
     peak = driver_peak + sum(worker_peak.values())
     working_set = driver_peak - driver_baseline + workers_growth
     return _row("kiln", resolution, seconds, peak, working_set, vertices, faces) | figures
-
-
-def _start_workers(ray, count: int) -> dict[int, int]:
-    """Bring up `count` worker processes (tasks that overlap in time) and read their RSS."""
-
-    @ray.remote(num_cpus=1)
-    def rss(pause: float):
-        import workers.block_meshing  # noqa: F401  (the task's imports, as the real tasks have)
-
-        time.sleep(pause)
-        return os.getpid(), rss_bytes()
-
-    return dict(ray.get([rss.remote(1.0) for _ in range(count)]))
 
 
 def _skimage_case(resolution: int) -> dict:

@@ -14,11 +14,8 @@ The field's parameters go to the object store once (`ray.put`); tasks are bounde
 from __future__ import annotations
 
 import io
-import os
-import resource
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import numpy as np
 import ray
@@ -34,43 +31,10 @@ from pipeline.sdf_rendering import FieldSpecs
 from pipeline.visibility_mask import visible_cells
 from workers.artifact_store import open_store
 from workers.task_fan_out import fan_out
+from workers.task_figures import TaskFigures, stamp
 
 Progress = Callable[[int, int], None] | None
 _RETRY = {"max_retries": 3, "retry_exceptions": [TransientError]}
-
-
-@dataclass
-class TaskFigures:
-    """Summed over a fan-out: tasks, task seconds, points evaluated; peak RSS by worker pid."""
-
-    tasks: int = 0
-    task_seconds: float = 0.0
-    points_evaluated: int = 0
-    peak_rss: dict[int, int] = field(default_factory=dict)
-
-    def add(self, result: dict) -> None:
-        self.tasks += 1
-        self.task_seconds += result["seconds"]
-        self.points_evaluated += result.get("points", 0)
-        pid = result["pid"]
-        self.peak_rss[pid] = max(self.peak_rss.get(pid, 0), result["peak_rss"])
-
-    def subtasks(self, *others: TaskFigures) -> dict:
-        """The stage's `subtasks` figure (workers/stages/base.py), with other fan-outs'."""
-        every = (self, *others)
-        return {
-            "tasks": sum(f.tasks for f in every),
-            "cpu_s": sum(f.task_seconds for f in every),
-            "peak_rss_bytes": max(max(f.peak_rss.values(), default=0) for f in every),
-        }
-
-
-def _stamp(start: float, **out) -> dict:
-    return out | {
-        "seconds": time.perf_counter() - start,
-        "pid": os.getpid(),
-        "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
-    }
 
 
 # --- visibility ---------------------------------------------------------------------------
@@ -83,7 +47,7 @@ def _visibility_task(params, specs, field_config, cameras, grid, threshold, stri
     origins = np.concatenate([o[::stride, ::stride].reshape(-1, 3) for o, _ in rays])
     dirs = np.concatenate([d[::stride, ::stride].reshape(-1, 3) for _, d in rays])
     cells = visible_cells(params, specs, field_config, origins, dirs, grid, threshold)
-    return _stamp(start, cells=cells.astype(np.int32))
+    return stamp(start, cells=cells.astype(np.int32))
 
 
 def visibility_on_ray(
@@ -153,7 +117,7 @@ def _evaluate_task(fn, grid, blocks, config: MeshConfig, store_url: str, key: st
         arrays[block_name(block)] = values.values
         points += int(values.evaluated.sum())
     open_store(store_url).put_bytes(key, _npz(arrays))
-    return _stamp(start, key=key, blocks=[tuple(int(b) for b in x) for x in blocks], points=points)
+    return stamp(start, key=key, blocks=[tuple(int(b) for b in x) for x in blocks], points=points)
 
 
 def evaluate_on_ray(
@@ -202,7 +166,7 @@ def _mesh_task(grid, store_url: str, key: str, masks: dict, level: float) -> dic
             )
             for block, mask in masks.items()
         }
-    return _stamp(start, meshes=meshes)
+    return stamp(start, meshes=meshes)
 
 
 class StoreMesher:

@@ -10,17 +10,45 @@ in the graphs below in place of its `None`.
 from __future__ import annotations
 
 from pipeline.errors import ConfigError
-from workers.stages import field, grid, ingest, mesh, poses
+from workers.stages import (
+    appearance,
+    evaluate,
+    export,
+    field,
+    grid,
+    ingest,
+    mesh,
+    poses,
+    simplify,
+)
 from workers.stages.base import Stage
 
 
-def _later_stages() -> tuple[Stage, ...]:
-    """simplify .. evaluate: not built yet for either method."""
+def _later_stages(appearance_fn) -> tuple[Stage, ...]:
+    """simplify .. evaluate: the same stages for both methods but the appearance model."""
     return (
-        Stage("simplify", None, needs=("mesh",)),
-        Stage("appearance", None, needs=("simplify", "poses")),
-        Stage("export", None, needs=("appearance",)),
-        Stage("evaluate", None, needs=("export", "poses")),
+        # Fans out Ray tasks of its own (decimation chunks, culling views).
+        Stage(
+            "simplify",
+            simplify.run,
+            needs=("mesh", "ingest", "poses"),
+            config_sections=("data", "simplify"),
+        ),
+        # One CPU, not the node's: it fans out rasterisation tasks before it fits on its device.
+        Stage(
+            "appearance",
+            appearance_fn,
+            needs=("simplify", "field", "ingest", "poses"),
+            config_sections=("appearance", "data", "seed"),
+            gpus=True,
+        ),
+        Stage("export", export.run, needs=("simplify", "appearance", "field")),
+        Stage(
+            "evaluate",
+            evaluate.run,
+            needs=("export", "appearance", "simplify", "field", "ingest", "poses"),
+            config_sections=("data",),
+        ),
     )
 
 
@@ -49,7 +77,7 @@ METHODS: dict[str, tuple[Stage, ...]] = {
             config_sections=("data", "field", "mesh"),
         ),
         Stage("mesh", mesh.run, needs=("grid",), config_sections=("mesh",)),
-        *_later_stages(),
+        *_later_stages(appearance.run),
     ),
     "bog": (
         _INGEST,
@@ -58,15 +86,15 @@ METHODS: dict[str, tuple[Stage, ...]] = {
         Stage("field", None, needs=("proposal",), gpus=True),
         Stage("grid", None, needs=("field",)),
         Stage("mesh", None, needs=("grid",)),
-        *_later_stages(),
+        *_later_stages(None),  # BOG's triplane + voxel appearance: not built yet
     ),
 }
 
 # What a finished job holds, and the stage that writes it (keys relative to the job).
 PRODUCTS: tuple[tuple[str, str], ...] = (
     ("mesh/", "mesh"),
+    ("simplify/mesh.ply", "simplify"),
     ("export/scene.glb.gz", "export"),
-    ("export/viewer/index.html", "export"),
     ("report/metrics.json", "evaluate"),
 )
 

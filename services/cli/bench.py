@@ -30,11 +30,25 @@ def _fusion(args: argparse.Namespace) -> dict:
     return benchmark_fusion()
 
 
+def _simplify(args: argparse.Namespace) -> dict:
+    from workers.simplify_benchmark import benchmark_simplify
+
+    return benchmark_simplify(resolution=args.simplify_resolution, ratio=args.ratio)
+
+
+def _raster(args: argparse.Namespace) -> dict:
+    from workers.raster_benchmark import benchmark_raster
+
+    return benchmark_raster(views=args.views)
+
+
 # The workers/ modules load only when their benchmark runs: some import JAX.
 BENCHES: dict[str, Callable[[argparse.Namespace], dict]] = {
     "field": _field,
     "mesh": _mesh,
     "fusion": _fusion,
+    "simplify": _simplify,
+    "raster": _raster,
 }
 
 DESCRIPTION = """\
@@ -47,6 +61,11 @@ Run a benchmark and print its rows and ratios (one JSON object with --json).
   fusion  50 depth maps (640x480) fused into one 512^3 truncated signed-distance grid by Kiln
           and by Open3D 0.19 (pip install -e '.[bench]'): seconds, peak RSS, and the Chamfer
           distance between the meshes in voxels; a missing Open3D is reported, not faked.
+  simplify  quadric decimation of a 3.6M-face closed mesh to 10 %: Kiln's chunks on 2 Ray
+          workers against one fast-simplification call and pymeshlab (the bench extra):
+          seconds, peak RSS, mean and Hausdorff distance to the input, watertightness.
+  raster  rays/s of the rasteriser (Embree, one ray per pixel centre) on a 1M-face mesh at
+          640x480 on 1 and 2 Ray workers, against bare embreex calls on one thread.
 """
 
 
@@ -69,6 +88,17 @@ def add_parser(subparsers) -> None:
         metavar="R",
         help="mesh: grid resolutions (default 256 512 1024 2048; the dense peer runs up to 512)",
     )
+    parser.add_argument(
+        "--simplify-resolution",
+        type=int,
+        default=1100,
+        metavar="R",
+        help="simplify: marching-cubes grid points per axis of the input (1100: 3.6M faces)",
+    )
+    parser.add_argument(
+        "--ratio", type=float, default=0.1, help="simplify: fraction of faces to keep"
+    )
+    parser.add_argument("--views", type=int, default=16, help="raster: 640x480 views")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     add_config_options(parser, default_preset="preview")
     parser.set_defaults(run=run)

@@ -3,8 +3,8 @@
 import numpy as np
 import trimesh
 
+from pipeline import rasteriser
 from pipeline.cameras import Camera, look_at
-from pipeline.raycast import z_depth_maps
 
 
 def orbit(views, width, height, radius=2.5, elevations=(-50, 0, 50), target=(0, 0, 0), fov=60):
@@ -23,7 +23,7 @@ def orbit(views, width, height, radius=2.5, elevations=(-50, 0, 50), target=(0, 
 
 def depth_maps(mesh: trimesh.Trimesh, cameras) -> list[np.ndarray]:
     """z-depth of the first hit per pixel centre (inf where the ray misses), float64."""
-    return [d.astype(np.float64) for d in z_depth_maps(mesh.vertices, mesh.faces, cameras)]
+    return [d.astype(np.float64) for d in rasteriser.depth_maps(mesh.vertices, mesh.faces, cameras)]
 
 
 def sphere() -> trimesh.Trimesh:

@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 
-from pipeline.raycast import z_depth_maps
+from pipeline.rasteriser import depth_maps
 from workers.fusion_benchmark import (
     PEERS,
     benchmark_fusion,
@@ -47,7 +47,7 @@ def test_the_scene_is_inside_the_unit_ball_and_seen_by_every_camera():
     assert np.linalg.norm(scene.vertices, axis=1).max() < 0.9
     assert np.ptp(thin.vertices @ thin.face_normals[0]) > 0  # not degenerate
     cameras = orbit_cameras(4, 64, 48)
-    depths = z_depth_maps(scene.vertices, scene.faces, cameras)
+    depths = depth_maps(scene.vertices, scene.faces, cameras)
     assert depths.shape == (4, 48, 64) and depths.dtype == np.float32
     hit = np.isfinite(depths)
     assert hit.mean(axis=(1, 2)).min() > 0.2 and np.all(depths[hit] > 1.0)

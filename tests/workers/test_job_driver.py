@@ -7,6 +7,7 @@ retry resumes from that checkpoint.
 """
 
 import functools
+import gzip
 import hashlib
 import json
 import math
@@ -25,23 +26,36 @@ from pipeline.cameras import Camera, look_at
 from pipeline.config import resolve
 from pipeline.dataset import load_dataset
 from pipeline.errors import TransientError
+from pipeline.gltf_export import decode_glb
 from pipeline.nerf_transforms import write_transforms
 from pipeline.rays import camera_rays
 from pipeline.scene_normalization import SceneTransform
 from pipeline.sdf_training import psnr
+from tests.gltf_validator import validate_or_skip
 from workers import stage_manifest
 from workers.directory_store import DirectoryStore
 from workers.job_driver import run_job, upload_source
 from workers.stage_graph import METHODS
 from workers.stages import field
 from workers.stages.base import Stage
+from workers.stages.evaluate import ROWS as EVALUATION_ROWS
 
 # Ray workers cannot import this test module: send its functions by value.
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
 
 JOB = "sphere"
-BUILT = ("ingest", "poses", "field", "grid", "mesh")
-NOT_BUILT = ("simplify", "appearance", "export", "evaluate")
+BUILT = (
+    "ingest",
+    "poses",
+    "field",
+    "grid",
+    "mesh",
+    "simplify",
+    "appearance",
+    "export",
+    "evaluate",
+)
+NOT_BUILT: tuple[str, ...] = ()
 # On `tiny`; tests/services/test_cli_reconstruct.py uses the same, so the two share compilations.
 SETTINGS = [
     "data.downscale=1",
@@ -53,6 +67,11 @@ SETTINGS = [
     "mesh.resolution=97",
     "mesh.block_cells=32",
     "mesh.visibility_stride=2",
+    "simplify.ratio=0.5",
+    "simplify.cull=true",
+    "appearance.steps=200",
+    "appearance.batch_pixels=1024",
+    "appearance.log_every=100",
 ]
 
 
@@ -142,18 +161,11 @@ def job_file(store, relative) -> Path:
     return store.root / "jobs" / JOB / relative
 
 
-def test_job_runs_the_built_stages_and_lists_the_rest(job):
+def test_job_runs_every_stage(job):
     result = job["result"]
-    assert result.status == "incomplete" and result.error is None
-    assert statuses(result) == {
-        **dict.fromkeys(BUILT, "ran"),
-        **dict.fromkeys(NOT_BUILT, "not built"),
-    }
-    assert result.not_built == NOT_BUILT
-    assert (
-        "export/scene.glb.gz" in result.not_produced
-        and "report/metrics.json" in result.not_produced
-    )
+    assert result.status == "succeeded" and result.error is None
+    assert statuses(result) == dict.fromkeys(BUILT, "ran")
+    assert result.not_built == NOT_BUILT and result.not_produced == ()
     assert result.figures["poses"]["source"] == "transforms.json"
 
 
@@ -173,6 +185,37 @@ def test_the_baked_mesh_is_the_photographed_sphere(job):
     assert figures["mesh"]["seen_cells"] <= figures["mesh"]["cells_after_growing"]
 
 
+def test_the_simplified_mesh_is_decimated_culled_and_ordered(job):
+    store = job["store"]
+    with np.load(job_file(store, "simplify/mesh.npz")) as mesh:
+        vertices, faces = mesh["vertices"], mesh["faces"]
+    figures = job["result"].figures["simplify"]
+    assert figures["faces_decimated"] == pytest.approx(figures["faces_in"] / 2, rel=0.02)
+    assert figures["faces"] == len(faces) == figures["faces_decimated"] - figures["faces_culled"]
+    assert 0 <= figures["culled_share"] < 0.5  # cameras all round: most of the sphere is seen
+    assert figures["acmr_32"] < figures["acmr_32_before"] and figures["acmr_32"] < 0.8
+    assert figures["vertices"] == len(vertices) == len(np.unique(faces))
+    assert figures["bytes"] == len(vertices) * 12 + len(faces) * 12
+
+
+def test_the_exported_scene_validates_and_is_scored_on_the_heldout_view(job):
+    store = job["store"]
+    glb = job_file(store, "export/scene.glb")
+    assert gzip.decompress(job_file(store, "export/scene.glb.gz").read_bytes()) == glb.read_bytes()
+    report = validate_or_skip(glb)
+    assert report["issues"]["numErrors"] == 0 and report["issues"]["numWarnings"] == 0
+    asset = decode_glb(glb.read_bytes())
+    simplified = job["result"].figures["simplify"]
+    assert len(asset.faces) == simplified["faces"]
+    metrics = json.loads(job_file(store, "report/metrics.json").read_text())
+    assert metrics["heldout_views"] == 1 and set(metrics["table"]) == set(EVALUATION_ROWS)
+    figures = job["result"].figures["evaluate"]
+    assert figures["mesh_8bit_psnr"] > figures["field_psnr"] - 6.0
+    assert abs(figures["quantisation_cost_db"]) < 0.5
+    assert 0.0 <= figures["mesh_8bit_lpips"] < 1.0
+    assert job_file(store, "evaluate/images_view_00.png").is_file()
+
+
 def test_artifact_layout_and_checksums(job):
     store = job["store"]
     for relative in (
@@ -187,12 +230,20 @@ def test_artifact_layout_and_checksums(job):
         "grid/visibility.npy",
         "mesh/mesh.npz",
         "mesh/mesh.ply",
+        "simplify/mesh.npz",
+        "simplify/mesh.ply",
+        "appearance/codes.npz",
+        "appearance/params.npz",
+        "appearance/fit.json",
+        "export/scene.glb",
+        "export/scene.glb.gz",
+        "report/metrics.json",
         "report/timings.json",
         "report/log.txt",
         "report/config.json",
     ):
         assert job_file(store, relative).is_file(), relative
-    for folder in ("upload", "input", "poses", "field", "grid", "mesh"):
+    for folder in ("upload", "input", *BUILT[1:]):
         manifest = stage_manifest.read_manifest(store, JOB, folder)
         assert manifest["outputs"], folder
         for key, meta in manifest["outputs"].items():
@@ -214,12 +265,14 @@ def test_time_table(job):
         row = rows[name]
         assert row["wall_s"] > 0 and row["cpu_s"] >= 0 and row["gpu_s"] == 0.0
         assert row["peak_rss_bytes"] > 50 << 20
-        # grid and mesh fan out tasks of their own, counted in their rows
-        assert row["tasks"] == 1 if name in ("ingest", "poses", "field") else row["tasks"] > 1
+        # grid, mesh, simplify and appearance fan out tasks of their own, counted in their rows
+        single = ("ingest", "poses", "field", "export", "evaluate")
+        assert row["tasks"] == 1 if name in single else row["tasks"] > 1
     assert rows["field"]["retries"] == 1 and rows["ingest"]["retries"] == 0
     assert rows["field"]["reference_hours"] == pytest.approx(9.5)
     assert rows["mesh"]["reference_hours"] == 20.7
-    assert rows["simplify"]["wall_s"] is None and rows["simplify"]["reference_hours"] == 3.7
+    assert rows["simplify"]["reference_hours"] == 3.7
+    assert rows["appearance"]["reference_hours"] == 26.2
     assert rows["poses"]["note"] == "cameras from transforms.json"
     assert result.timings["total"]["reference_hours"] == 60.1
 
@@ -245,7 +298,8 @@ def test_progress_reaches_the_caller(job):
     fractions = [e.fraction for e in field_events if e.status == "running"]
     assert any(0 < f < 1 for f in fractions) and field_events[-1].status == "ran"
     assert any(e.message.startswith("step 150/150") for e in field_events)
-    assert {e.status for e in job["events"] if e.stage == "simplify"} == {"not built"}
+    fitting = [e.message for e in job["events"] if e.stage == "appearance"]
+    assert any(m.startswith("step 200/200") for m in fitting)
     assert any("faces" in e.message for e in job["events"] if e.stage == "mesh")
 
 
@@ -316,8 +370,7 @@ def test_user_error_fails_its_stage_at_once(tmp_path):
     assert result.error_kind == "input" and "only 2 photo(s)" in result.error
     assert statuses(result) == {
         "ingest": "failed",
-        **dict.fromkeys(("poses", "field", "grid", "mesh"), "not run"),
-        **dict.fromkeys(NOT_BUILT, "not built"),
+        **dict.fromkeys(BUILT[1:], "not run"),
     }
     log = (store.root / "jobs" / "two" / "report" / "log.txt").read_text()
     assert "attempt 2" not in log and "failed (input): only 2 photo(s)" in log

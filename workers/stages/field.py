@@ -145,19 +145,19 @@ def _render_heldout(store, job_id, config, dataset: Dataset, result, progress) -
         name = dataset.names[index]
         scores[name] = psnr(rendered["rgb"], dataset.images[index])
         store.put_bytes(
-            job_key(job_id, f"{FOLDER}/heldout/{_flat_stem(name)}.png"), _png(rendered["rgb"])
+            job_key(job_id, f"{FOLDER}/heldout/{flat_stem(name)}.png"), png_bytes(rendered["rgb"])
         )
         fraction = TRAIN_SHARE + (1 - TRAIN_SHARE) * done / len(dataset.test)
         progress(fraction, f"held-out view {done}/{len(dataset.test)}: {scores[name]:.2f} dB")
     return scores
 
 
-def _flat_stem(name: str) -> str:
+def flat_stem(name: str) -> str:
     """`images/view_000.jpg` -> `images_view_000`: unique among a dataset's names."""
     return Path(name).with_suffix("").as_posix().replace("/", "_")
 
 
-def _png(rgb: np.ndarray) -> bytes:
+def png_bytes(rgb: np.ndarray) -> bytes:
     buffer = io.BytesIO()
     Image.fromarray(np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8)).save(buffer, "PNG")
     return buffer.getvalue()

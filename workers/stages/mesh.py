@@ -16,7 +16,6 @@ from __future__ import annotations
 import io
 
 import numpy as np
-import trimesh
 
 from pipeline.block_grid import BlockGrid
 from pipeline.block_marching_cubes import weld_blocks
@@ -24,6 +23,7 @@ from pipeline.config import ReconstructionConfig
 from pipeline.contraction import uncontract
 from pipeline.region_growing import cells_to_masks, grow_regions
 from workers.artifact_store import ArtifactStore
+from workers.mesh_artifacts import put_mesh
 from workers.sdf_baking import StoreMesher, parse_block_name
 from workers.stage_manifest import job_key
 from workers.stages.base import SUBTASKS
@@ -53,9 +53,7 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
     )
     vertices, faces = weld_blocks(meshes[b] for b in sorted(meshes))  # the same every run
     points = uncontract(grid.coords(vertices)).astype(np.float32)
-    store.put_bytes(job_key(job_id, f"{FOLDER}/mesh.npz"), _npz(points, faces))
-    mesh = trimesh.Trimesh(points, faces, process=False)
-    store.put_bytes(job_key(job_id, f"{FOLDER}/mesh.ply"), mesh.export(file_type="ply"))
+    mesh = put_mesh(store, job_id, FOLDER, points, faces)
     progress(1.0, f"{len(points):,} vertices, {len(faces):,} faces")
     return {
         "vertices": int(len(points)),
@@ -68,9 +66,3 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
         SUBTASKS: mesher.figures.subtasks(),
         "note": f"{len(faces):,} faces, {growth.iterations} growing iterations",
     }
-
-
-def _npz(vertices: np.ndarray, faces: np.ndarray) -> bytes:
-    buffer = io.BytesIO()
-    np.savez(buffer, vertices=vertices, faces=faces)
-    return buffer.getvalue()

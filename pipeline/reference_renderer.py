@@ -1,0 +1,70 @@
+"""The reference renderer: what the viewer's fragment shader draws, in Python, for any camera.
+
+It renders a `BakedAsset` (pipeline/baked_asset.py) as read back from the exported file, so
+every 8-bit rounding the file made is in the picture: the rasteriser (pipeline/rasteriser.py)
+finds each pixel centre's face and barycentrics, the per-vertex codes (value / 255) are
+interpolated there as a GPU interpolates normalised attributes, and the spherical Gaussians are
+evaluated along the pixel's view direction (pipeline/spherical_gaussians.shade), lobe 0 only on
+far faces. Pixels that hit nothing get the asset's clear colour. `kiln eval` and the evaluate
+stage score these images against held-out photos.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pipeline.baked_asset import BakedAsset
+from pipeline.cameras import Camera
+from pipeline.rasteriser import Raster, rasterise
+from pipeline.raycast import RayCaster
+from pipeline.rays import camera_rays
+from pipeline.spherical_gaussians import interpolate, lobe_mask, shade
+
+
+@jax.jit
+def _shade_pixels(codes: dict, corners, barycentric, dirs, near):
+    return shade(interpolate(codes, corners, barycentric), dirs, lobe_mask(near))
+
+
+def shade_raster(asset: BakedAsset, raster: Raster, camera: Camera) -> np.ndarray:
+    """[H, W, 3] float32 image in [0, 1] of the asset's 8-bit codes over one raster."""
+    clear = asset.clear.astype(np.float32) / 255.0
+    return shade_codes(asset.codes_float(), asset.faces, asset.near, clear, raster, camera)
+
+
+def shade_codes(
+    codes: dict,
+    faces: np.ndarray,
+    near: np.ndarray,
+    clear: np.ndarray,
+    raster: Raster,
+    camera: Camera,
+) -> np.ndarray:
+    """The same for per-vertex codes in [0, 1] of any precision (float32 [V, ...] arrays), the
+    mesh's faces [F, 3], their near flags [F] and the clear colour [3] in [0, 1]."""
+    face = raster.face_id.ravel()
+    hit = face >= 0
+    image = np.broadcast_to(np.asarray(clear, np.float32), (len(face), 3)).copy()
+    if hit.any():
+        _, dirs = camera_rays(camera)
+        ids = face[hit]
+        rgb = _shade_pixels(
+            {k: jnp.asarray(v, jnp.float32) for k, v in codes.items()},
+            jnp.asarray(faces[ids].astype(np.int32)),
+            jnp.asarray(raster.barycentric.reshape(-1, 3)[hit]),
+            jnp.asarray(dirs.reshape(-1, 3)[hit].astype(np.float32)),
+            jnp.asarray(near[ids]),
+        )
+        image[hit] = np.asarray(rgb)
+    return image.reshape(camera.height, camera.width, 3)
+
+
+def render_views(asset: BakedAsset, cameras: Iterable[Camera]) -> Iterator[np.ndarray]:
+    """The asset seen by each camera in turn ([H, W, 3] float32 in [0, 1])."""
+    caster = RayCaster(asset.vertices, asset.faces.astype(np.int32))
+    for camera in cameras:
+        yield shade_raster(asset, rasterise(caster, camera), camera)
