@@ -165,7 +165,7 @@ class SimplifyConfig(StrictModel):
         None, ge=1, description="face count to decimate to (overrides ratio)"
     )
     chunk_faces: int = Field(
-        2_000_000, ge=10_000, description="larger meshes are decimated in chunks on Ray"
+        1_000_000, ge=10_000, description="larger meshes are decimated in chunks on Ray"
     )
     cull: bool = Field(False, description="drop faces no training camera sees")
     cull_rings: int = Field(

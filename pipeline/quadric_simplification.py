@@ -6,8 +6,8 @@ enough to collapse at its aggressiveness `agg`).
 
 One call of `fast-simplification` (Fast-Quadric-Mesh-Simplification) runs on one core and
 holds the whole mesh. A mesh too large for one call is cut into `k` spatial chunks
-(`split_chunks`: faces by centroid, recursive median cuts across the longest axis, so chunks
-hold equal face counts). Each chunk is simplified on its own with its open border held fixed
+(`split_chunks`: recursive quantile cuts across the longest axis, so chunks hold about equal
+face counts). Each chunk is simplified on its own with its open border held fixed
 (`preserve_border`: no edge touching a border vertex collapses), so the vertices on a seam
 between chunks come out of both chunks unmoved, bit for bit. `merge_chunks` welds them by
 position: the result has no cracks, and is watertight where the input was. The price is a band
@@ -64,8 +64,8 @@ def target_face_count(faces: int, target_faces: int | None, ratio: float | None)
 
 def split_chunks(vertices: np.ndarray, faces: np.ndarray, chunks: int) -> np.ndarray:
     """[F] int32 chunk label of each face, in 0 .. chunks - 1: spatially coherent chunks of
-    about equal size. Recursive median cuts across the longest axis split the vertices; a face
-    goes with its first vertex (a third of the memory traffic of centroids, as coherent)."""
+    about equal size. Recursive quantile cuts across the longest axis split the vertices; a
+    face goes with its first vertex (a third of the memory traffic of centroids, as coherent)."""
     _check_mesh(vertices, faces)
     if chunks < 1:
         raise ValueError(f"chunks must be >= 1, got {chunks}")
@@ -76,24 +76,32 @@ def split_chunks(vertices: np.ndarray, faces: np.ndarray, chunks: int) -> np.nda
 
 def _cut(positions: np.ndarray, ids: np.ndarray, first: int, count: int, labels) -> None:
     """Give the points `ids` the labels first .. first + count - 1, cutting each set across
-    its longest axis at the share of points its labels take."""
+    its longest axis at the share of points its labels take. The cut is placed at the
+    quantile of an even subsample (at most `_CUT_SAMPLE` points): shares are right to a
+    fraction of a percent at a small part of the cost of an exact partition."""
     if count == 1:
         labels[ids] = first
         return
-    own = positions[ids]
-    axis = int(np.argmax(own.max(axis=0) - own.min(axis=0)))
+    sample = positions[ids[:: max(1, len(ids) // _CUT_SAMPLE)]]
+    axis = int(np.argmax(sample.max(axis=0) - sample.min(axis=0)))
     left = count // 2
-    split = len(ids) * left // count
-    order = np.argpartition(own[:, axis], split) if 0 < split < len(ids) else np.arange(len(ids))
-    _cut(positions, ids[order[:split]], first, left, labels)
-    _cut(positions, ids[order[split:]], first + left, count - left, labels)
+    cut = np.quantile(sample[:, axis], left / count)
+    below = positions[ids, axis] < cut
+    _cut(positions, ids[below], first, left, labels)
+    _cut(positions, ids[~below], first + left, count - left, labels)
+
+
+_CUT_SAMPLE = 100_000
 
 
 def chunk_mesh(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, chunk: int):
-    """The faces labelled `chunk` as a mesh of their own: (vertices, faces) re-indexed."""
+    """The faces labelled `chunk` as a mesh of their own: (vertices, faces) re-indexed, the
+    vertices in their original order."""
     own = faces[labels == chunk]
-    used, local = np.unique(own, return_inverse=True)
-    return vertices[used], local.reshape(-1, 3).astype(np.int32)
+    used = np.zeros(len(vertices), bool)
+    used[own] = True
+    local = np.cumsum(used, dtype=np.int64) - 1  # old index -> new, where used
+    return vertices[used], local[own].astype(np.int32)
 
 
 def simplify_chunk(

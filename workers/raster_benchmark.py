@@ -3,7 +3,7 @@
 A closed bumpy sphere (pipeline/analytic_sdf.BumpySphere) of about 1M faces, seen by `views`
 640x480 cameras on a ring around it, each pixel centre one ray (pipeline/rasteriser.py):
 - `kiln` on a local Ray with 1 CPU and with 2 CPUs: workers/rasterisation.rasterise_on_ray,
-  its workers already up; each task builds the Embree scene for its views (counted);
+  its workers already up; each worker builds the Embree scene once (counted);
 - `embreex`: the peer, one `scene.run(origins, dirs, output=1)` per view in one process on one
   thread with the rays made beforehand: Embree's own speed, without Kiln's ray generation,
   barycentrics, depth or Ray.
@@ -30,7 +30,7 @@ FIELD = BumpySphere()
 WIDTH, HEIGHT = 640, 480
 
 
-def benchmark_raster(resolution: int = 580, views: int = 16) -> dict:
+def benchmark_raster(resolution: int = 420, views: int = 48) -> dict:
     """The benchmark's JSON object (design.md, "Benchmarks")."""
     with tempfile.TemporaryDirectory(prefix="kiln-bench-raster-") as tmp:
         source = Path(tmp) / "mesh.npz"

@@ -1,9 +1,13 @@
 """The rasteriser (pipeline/rasteriser.py) sharded by view over Ray tasks.
 
-The mesh goes to the object store once (`ray.put`); each task builds the Embree scene for its
-batch of views (one core: the task holds one CPU), rasterises them and hands each raster to a
-`reduce(view_index, raster)` function, returning only what that keeps (a list of seen face ids
-for culling, pixel statistics for a benchmark), never the rasters themselves unless asked.
+The mesh goes to the object store once (`ray.put`) and batches of views fan out as tasks
+(bounded in flight). Building the Embree scene costs about 1 s for 1M faces, as long as
+rasterising 10 views at 640x480, so a worker process keeps the scene of the last mesh it saw
+(keyed by the mesh's object id) and later batches on that worker reuse it; a worker holds at
+most one scene. Pooled task workers are already running, where a fresh actor per call would
+spend a second or two starting its process. Each raster goes to `reduce(view_index, raster)`
+in the task and only what that keeps travels back (seen face ids for culling, whole rasters for
+appearance fitting). A lost worker costs a retried batch.
 """
 
 from __future__ import annotations
@@ -23,7 +27,6 @@ from workers.task_fan_out import fan_out
 from workers.task_figures import TaskFigures, stamp
 
 Reduce = Callable[[int, Raster], Any]
-_RETRY = {"max_retries": 3, "retry_exceptions": [TransientError]}
 
 
 def seen_faces(_: int, raster: Raster) -> np.ndarray:
@@ -36,11 +39,26 @@ def whole_raster(_: int, raster: Raster) -> Raster:
     return raster
 
 
-@ray.remote(**_RETRY)
-def _raster_task(mesh: tuple[np.ndarray, np.ndarray], views, reduce: Reduce) -> dict:
+_SCENE: dict = {}  # this worker's scene: {"key": object id hex, "caster": RayCaster}
+
+
+def _caster(mesh_ref) -> tuple[RayCaster, float]:
+    """The Embree scene of the referenced mesh, built here unless this worker has it; the
+    seconds spent building (0 when reused)."""
+    key = mesh_ref.hex()
+    if _SCENE.get("key") != key:
+        start = time.perf_counter()
+        _SCENE.clear()  # drop the old scene before building the new one
+        _SCENE.update(key=key, caster=RayCaster(*ray.get(mesh_ref), threads=1))
+        return _SCENE["caster"], time.perf_counter() - start
+    return _SCENE["caster"], 0.0
+
+
+@ray.remote(max_retries=3, retry_exceptions=[TransientError])
+def _raster_task(mesh_refs: list, views, reduce: Reduce) -> dict:
+    # The ref inside a list arrives as a ref (not resolved), so its id can key the cache.
     start = time.perf_counter()
-    caster = RayCaster(*mesh, threads=1)
-    build = time.perf_counter() - start
+    caster, build = _caster(mesh_refs[0])
     results = [(i, reduce(i, rasterise(caster, camera))) for i, camera in views]
     rays = sum(camera.width * camera.height for _, camera in views)
     return stamp(start, results=results, rays=rays, build_seconds=build)
@@ -51,7 +69,7 @@ def rasterise_on_ray(
     faces: np.ndarray,
     cameras: Sequence[Camera],
     reduce: Reduce = seen_faces,
-    views_per_task: int = 4,
+    views_per_task: int = 2,
     max_in_flight: int | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[list, TaskFigures]:
@@ -70,7 +88,7 @@ def rasterise_on_ray(
 
     fan_out(
         batches,
-        lambda batch: _raster_task.remote(mesh_ref, batch, reduce),
+        lambda batch: _raster_task.remote([mesh_ref], batch, reduce),
         collect,
         max_in_flight,
         progress,

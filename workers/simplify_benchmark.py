@@ -2,9 +2,9 @@
 
 The input is a closed bumpy sphere (pipeline/analytic_sdf.BumpySphere) meshed by Kiln's block
 marching cubes at `resolution` points per axis over [-1.3, 1.3]^3 (about 3.6M faces at the
-default 1100), decimated to `ratio` of its faces by:
+default 800), decimated to `ratio` of its faces by:
 - `kiln`: workers/sharded_simplification.simplify_on_ray on a local Ray with 2 CPUs (its
-  workers already up), chunks of at most 2M faces, seams held fixed;
+  workers already up), chunks of at most 1M faces, seams held fixed;
 - `fast_simplification`: one `fast_simplification.simplify` call on the whole mesh;
 - `pymeshlab`: MeshLab's quadric edge collapse decimation (the `bench` extra), if installed;
   a missing pymeshlab is reported in the row, not faked.
@@ -38,7 +38,7 @@ PEERS = ("fast_simplification", "pymeshlab")
 SAMPLES = 200_000
 
 
-def benchmark_simplify(resolution: int = 1100, ratio: float = 0.1) -> dict:
+def benchmark_simplify(resolution: int = 800, ratio: float = 0.1) -> dict:
     """The benchmark's JSON object (design.md, "Benchmarks")."""
     with tempfile.TemporaryDirectory(prefix="kiln-bench-simplify-") as tmp:
         source = Path(tmp) / "input.npz"

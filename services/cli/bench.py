@@ -91,14 +91,14 @@ def add_parser(subparsers) -> None:
     parser.add_argument(
         "--simplify-resolution",
         type=int,
-        default=1100,
+        default=800,
         metavar="R",
-        help="simplify: marching-cubes grid points per axis of the input (1100: 3.6M faces)",
+        help="simplify: marching-cubes grid points per axis of the input (800: about 3.6M faces)",
     )
     parser.add_argument(
         "--ratio", type=float, default=0.1, help="simplify: fraction of faces to keep"
     )
-    parser.add_argument("--views", type=int, default=16, help="raster: 640x480 views")
+    parser.add_argument("--views", type=int, default=48, help="raster: 640x480 views")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     add_config_options(parser, default_preset="preview")
     parser.set_defaults(run=run)

@@ -153,7 +153,35 @@ def figures_rows(figures: dict) -> dict:
             if poses.get("source") == "transforms.json"
             else f"{poses['num_registered']} of {poses['num_images']} registered (COLMAP)"
         )
+    simplified = figures.get("simplify") or {}
+    if simplified:
+        faces = f"{simplified['faces_in']:,} -> {simplified['faces']:,}"
+        rows["mesh faces (baked -> final)"] = faces
+        rows["ACMR (FIFO 32)"] = simplified["acmr_32"]
+    exported = figures.get("export") or {}
+    if exported:
+        rows["scene.glb.gz (MB)"] = exported["gz_bytes"] / 1e6
     return rows
+
+
+QUALITY_ROWS = {
+    "field": "field (volume rendering)",
+    "mesh_field_colour": "mesh, field's appearance",
+    "mesh_realtime": "mesh, real-time appearance",
+    "mesh_8bit": "mesh, after 8-bit export",
+}
+
+
+def quality_table(metrics: dict) -> Table:
+    """BOG Table 9's rows on the held-out views, from report/metrics.json."""
+    views = metrics["heldout_views"]
+    table = Table(title=f"held-out quality ({views} views)", title_justify="left")
+    for header in ("", "PSNR", "SSIM", "LPIPS"):
+        table.add_column(header, justify="left" if not header else "right")
+    for key, label in QUALITY_ROWS.items():
+        row = metrics["table"][key]
+        table.add_row(label, f"{row['psnr']:.2f}", f"{row['ssim']:.3f}", f"{row['lpips']:.3f}")
+    return table
 
 
 def print_result(result, job_dir: Path) -> None:
@@ -165,6 +193,12 @@ def print_result(result, job_dir: Path) -> None:
         f"job {result.job_id}: {result.status} in {result.timings['run_wall_s']:.1f} s; "
         f"artifacts in {job_dir}"
     )
+    metrics = job_dir / "report" / "metrics.json"
+    if metrics.is_file() and (loaded := json.loads(metrics.read_text())).get("heldout_views"):
+        out_console.print(quality_table(loaded))
+    scene = job_dir / "export" / "scene.glb.gz"
+    if scene.is_file():
+        out_console.print(f"scene: {scene} (glTF 2.0; the web viewer is not built yet)")
     if result.not_built:
         out_console.print(f"not built yet, so not run: {', '.join(result.not_built)}")
     if result.not_produced:
