@@ -41,11 +41,12 @@ def test_layer_imports_point_down(layer):
 
 
 def test_services_do_not_load_jax():
-    """Importing the CLI (and so `kiln --help`) loads no JAX: commands that run JAX-backed
-    pipeline code locally import it inside the command."""
+    """Importing the CLI (and so `kiln --help`) or the API app loads no JAX (nor Ray): commands
+    that run JAX-backed pipeline code locally import it inside the command, and the service
+    runs jobs in driver processes of their own."""
     code = (
-        "import sys, services.cli.main; "
-        "print(sorted(m for m in ('jax', 'optax') if m in sys.modules))"
+        "import sys, services.cli.main, services.api.app; "
+        "print(sorted(m for m in ('jax', 'optax', 'ray') if m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0, out.stderr

@@ -206,6 +206,20 @@ def run_job(
             ray.shutdown()
 
 
+def discard_from(store_url: str, job_id: str, config: ReconstructionConfig, name: str) -> list[str]:
+    """Make stage `name` and every stage after it in the method's graph incomplete (their
+    manifests and outputs removed), so the next run re-runs them; returns their names."""
+    graph = method_stages(config.method)
+    names = [s.name for s in graph]
+    if name not in names:
+        raise InputError(f"no stage {name!r} in {config.method}; stages: {', '.join(names)}")
+    store = open_store(store_url)
+    later = graph[names.index(name) :]
+    for stage in later:
+        stage_manifest.clear_stage(store, job_id, stage.folder)
+    return [s.name for s in later]
+
+
 @dataclass
 class _JobRun:
     store_url: str

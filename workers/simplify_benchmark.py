@@ -10,7 +10,8 @@ default 800), decimated to `ratio` of its faces by:
   a missing pymeshlab is reported in the row, not faked.
 Each case runs in a fresh process (its own peak RSS) and leaves its mesh in a scratch folder;
 the parent then measures each against the input: symmetric mean and Hausdorff surface distance
-(pipeline/mesh_distance.py, sampled) and watertightness.
+(pipeline/mesh_distance.py, sampled), watertightness, and ACMR (FIFO 32) as it came out and
+after the simplify stage's vertex-cache ordering (pipeline/vertex_cache.py).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import trimesh
 from pipeline.analytic_sdf import BumpySphere
 from pipeline.block_grid import BlockGrid
 from pipeline.mesh_distance import surface_distance
+from pipeline.vertex_cache import acmr, optimise_order
 from workers.benchmark_process import machine, peak_rss_bytes, run_case, start_ray_workers
 
 FIELD = BumpySphere()
@@ -44,6 +46,8 @@ def benchmark_simplify(resolution: int = 800, ratio: float = 0.1) -> dict:
         source = Path(tmp) / "input.npz"
         made = run_case(__name__, ["mesh", str(resolution), str(source)], timeout_s=3600)
         vertices, faces = _load(source)
+        ordered = optimise_order(vertices, faces)[1]
+        made |= {"acmr_32": acmr(faces, 32), "acmr_32_ordered": acmr(ordered, 32)}
         rows = []
         for impl in IMPLS:
             out = Path(tmp) / f"{impl}.npz"
@@ -60,6 +64,8 @@ def benchmark_simplify(resolution: int = 800, ratio: float = 0.1) -> dict:
             "faces_in": made["faces"],
             "vertices_in": made["vertices"],
             "watertight_in": made["watertight"],
+            "acmr_32_in": made["acmr_32"],
+            "acmr_32_in_ordered": made["acmr_32_ordered"],
             "ratio": ratio,
             "ray_workers": 2,
             "distance_samples": SAMPLES,
@@ -83,10 +89,14 @@ def _ratios(rows: list[dict]) -> dict:
 
 def _quality(vertices, faces, out_vertices, out_faces) -> dict:
     distance = surface_distance(vertices, faces, out_vertices, out_faces, samples=SAMPLES)
+    _, ordered, _ = optimise_order(out_vertices, out_faces)
     return {
         "mean_distance": distance["mean"],
         "hausdorff_distance": distance["hausdorff"],
         "watertight": bool(trimesh.Trimesh(out_vertices, out_faces, process=False).is_watertight),
+        "acmr_32": acmr(out_faces, 32),
+        "acmr_32_ordered": acmr(ordered, 32),
+        "acmr_16_ordered": acmr(ordered, 16),
     }
 
 

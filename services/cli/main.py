@@ -11,20 +11,20 @@ import argparse
 import sys
 
 from pipeline.errors import KilnError
-from services.cli import bench, config_cmd, demo, poses, reconstruct, sample
+from services.cli import bench, config_cmd, demo, keys, poses, reconstruct, sample, serve
 from services.cli.console import error
 
-COMMANDS = (sample, poses, reconstruct, demo, config_cmd, bench)
+COMMANDS = (sample, poses, reconstruct, demo, config_cmd, bench, serve, keys)
 
 DESCRIPTION = """\
 Kiln turns a set of photos into a real-time renderable 3D scene (BakedSDF or Binary Opacity
 Grids): camera poses with COLMAP, a neural field in JAX, a baked mesh with a spherical-Gaussian
 appearance model, exported as glTF.
 
-Built so far: the bundled sample scene (`kiln sample`), the poses stage (`kiln poses`), the
-BakedSDF field's training code with its benchmark (`kiln bench field`), and `kiln reconstruct`,
-which runs the built stages (ingest, poses, field) as Ray tasks with a per-stage time table and
-lists the stages still to come. `kiln demo` runs ingest and poses on the sample.
+`kiln reconstruct` runs a whole BakedSDF job on this machine (every stage as Ray tasks, a
+per-stage time table, held-out quality, scene.glb.gz); `kiln demo` does it on the bundled
+sample. `kiln serve` runs the REST API (jobs under /v1, OpenAPI at /docs) with `kiln keys
+create` for its API keys. `kiln bench` measures each stage against a named peer.
 """
 
 

@@ -100,3 +100,10 @@ def test_config_hash_covers_only_the_named_sections():
     more_steps = tiny.model_copy(update={"field": tiny.field.model_copy(update={"steps": 7})})
     assert sm.config_hash(tiny, ["poses", "seed"]) == sm.config_hash(more_steps, ["seed", "poses"])
     assert sm.config_hash(tiny, ["field"]) != sm.config_hash(more_steps, ["field"])
+
+
+def test_stage_names_match_the_graphs():
+    from workers.stage_graph import METHODS
+    from workers.stage_names import STAGE_NAMES
+
+    assert {m: tuple(s.name for s in g) for m, g in METHODS.items()} == STAGE_NAMES

@@ -77,7 +77,17 @@ def upload_source(store: ArtifactStore, job_id: str, source: Path) -> dict[str, 
     stage_manifest.clear_stage(store, job_id, UPLOAD)
     for key, path in files.items():
         store.put_file(job_key(job_id, f"{UPLOAD}/{key}"), path)
-    kind = "transforms.json" if TRANSFORMS in files else "photos"
+    return seal_upload(store, job_id)
+
+
+def seal_upload(store: ArtifactStore, job_id: str) -> dict[str, Any]:
+    """Write the manifest of what is under the job's `upload/` (checksums read back from the
+    store): the upload is complete from this moment and ingest may run. The service calls it
+    when a job is committed; `upload_source` when it has copied a folder."""
+    keys = stage_manifest.output_keys(store, job_id, UPLOAD)
+    if not keys:
+        raise InputError("nothing was uploaded: add photos (or a transforms.json dataset) first")
+    kind = "transforms.json" if f"{UPLOAD}/{TRANSFORMS}" in keys else "photos"
     manifest = stage_manifest.build_manifest(
         store,
         job_id,
@@ -86,7 +96,7 @@ def upload_source(store: ArtifactStore, job_id: str, source: Path) -> dict[str, 
         version=1,
         config_digest="",
         upstream={},
-        figures={"source": kind, "files": len(files)},
+        figures={"source": kind, "files": len(keys)},
         timings={},
     )
     stage_manifest.write_manifest(store, UPLOAD, manifest)

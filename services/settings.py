@@ -1,0 +1,51 @@
+"""The service's settings, read from `KILN_*` environment variables (pydantic-settings).
+
+Embedded defaults need no set-up: `KILN_DATA_DIR` (./kiln-data) holds the SQLite job database
+and the directory artifact store, and jobs run on a local Ray. A deployment points
+`KILN_DATABASE_URL` at PostgreSQL, `KILN_STORE_URL` at S3 (`s3://bucket/prefix`, with the
+usual AWS variables and `KILN_S3_ENDPOINT_URL`) and `KILN_RAY_ADDRESS` at a cluster.
+Outside `KILN_ENVIRONMENT=development` the embedded database and store are refused.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+MB = 1 << 20
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="KILN_", frozen=True)
+
+    environment: Literal["development", "production"] = "development"
+    data_dir: Path = Path("kiln-data")
+    database_url: str | None = None
+    store_url: str | None = None
+    ray_address: str | None = None
+    max_concurrent_jobs: int = Field(1, ge=1)
+    max_file_bytes: int = Field(100 * MB, ge=1, description="one photo")
+    max_upload_bytes: int = Field(8 * 1024 * MB, ge=1, description="one job's photos in all")
+    max_images: int = Field(2000, ge=3)
+    max_zip_ratio: float = Field(200.0, gt=1, description="uncompressed / compressed, per entry")
+    heartbeat_timeout_s: float = Field(120.0, gt=0, description="a silent driver is requeued")
+
+    @model_validator(mode="after")
+    def _no_embedded_defaults_in_production(self) -> Settings:
+        if self.environment == "production" and not (self.database_url and self.store_url):
+            raise ValueError(
+                "KILN_ENVIRONMENT=production needs KILN_DATABASE_URL and KILN_STORE_URL "
+                "(the embedded SQLite database and directory store are for development)"
+            )
+        return self
+
+    @property
+    def database(self) -> str:
+        return self.database_url or f"sqlite:///{(self.data_dir / 'kiln.db').resolve()}"
+
+    @property
+    def store(self) -> str:
+        return self.store_url or (self.data_dir / "store").resolve().as_uri()
