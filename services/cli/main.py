@@ -11,10 +11,20 @@ import argparse
 import sys
 
 from pipeline.errors import KilnError
-from services.cli import bench, config_cmd, demo, keys, poses, reconstruct, sample, serve
+from services.cli import (
+    bench,
+    client,
+    config_cmd,
+    demo,
+    keys,
+    poses,
+    reconstruct,
+    sample,
+    serve,
+)
 from services.cli.console import error
 
-COMMANDS = (sample, poses, reconstruct, demo, config_cmd, bench, serve, keys)
+COMMANDS = (sample, poses, reconstruct, demo, config_cmd, bench, serve, keys, client)
 
 DESCRIPTION = """\
 Kiln turns a set of photos into a real-time renderable 3D scene (BakedSDF or Binary Opacity
