@@ -1,64 +1,111 @@
-"""`kiln demo`: the bundled sample through every stage Kiln has so far."""
+"""`kiln demo`: the bundled sample through the embedded service, end to end.
+
+Renders the sample scene, starts the REST API on 127.0.0.1 (the embedded defaults: SQLite and
+a directory store under `--out`, a local Ray for the job's driver process), and is its own
+client: it creates an API key and a job, uploads the photos, commits, follows the job stage by
+stage, then prints the time table, the held-out quality table, where the scene is (file and
+URL) and how the recovered cameras compare with the true ones. A second run with the same
+preset and settings finds its job (by idempotency key) and prints it again without re-running.
+"""
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
+import socket
+import threading
 import time
 from pathlib import Path
 
+from pipeline.config import load_file
 from pipeline.pose_alignment import compare_to_reference, read_reference_cameras
+from services.cli.client import FINISHED, Client
 from services.cli.console import err_console, key_value_table, out_console, progress_bar
-from services.cli.options import add_config_options, config_from_args
-from services.cli.reconstruct import StageBars, print_result
-
-JOB = "sample"
+from services.cli.options import add_config_options
+from services.cli.reconstruct import StageBars, quality_table, time_table
 
 
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
         "demo",
-        help="run what Kiln has on the bundled sample scene",
+        help="the bundled sample scene through the embedded service",
         description="Render the bundled sample scene (photos plus their true cameras and "
-        "mesh) and run a reconstruction job on the photos with every stage built so far "
-        "(ingest, poses with COLMAP, field, grid, mesh) as Ray tasks on a local Ray. Prints "
-        "the per-stage time table and checks the recovered cameras against the true ones. "
-        "At the default `preview` preset the field alone takes 10-17 minutes on 2 CPU "
-        "cores; `--preset tiny` takes about 4 minutes in all.",
+        "mesh), start the REST API on 127.0.0.1 with the embedded defaults, and submit the "
+        "photos to it as a job that runs every stage (ingest, poses with COLMAP, field, grid, "
+        "mesh, simplify, appearance, export, evaluate). Prints the per-stage time table, the "
+        "held-out quality table and where scene.glb.gz is, and checks the recovered cameras "
+        "against the true ones. At the default `preview` preset the field alone takes 10-17 "
+        "minutes on 2 CPU cores; `--preset tiny --views 24` takes about 2 minutes in all.",
     )
     parser.add_argument(
         "--out",
         type=Path,
         default=Path("kiln-data/demo"),
         metavar="DIR",
-        help="working folder (default kiln-data/demo); a second run resumes",
+        help="working folder (default kiln-data/demo); a second run finds its finished job",
     )
     parser.add_argument("--views", type=int, default=48, help="sample photos (default 48)")
     add_config_options(parser, default_preset="preview")
     parser.set_defaults(run=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    # JAX- and Ray-backed: loaded only when run.
-    from pipeline.sample_scene import write_sample
-    from workers.artifact_store import open_store
-    from workers.job_driver import run_job, upload_source
+def assignments(args: argparse.Namespace) -> list[str]:
+    """The job's overrides: a `--config` file flattened to key.path=value, then `--set`s."""
+    flat: list[str] = []
 
-    config = config_from_args(args)
+    def walk(prefix: str, node) -> None:
+        if isinstance(node, dict):
+            for key, value in node.items():
+                walk(f"{prefix}{key}.", value)
+        else:
+            flat.append(f"{prefix[:-1]}={json.dumps(node)}")
+
+    if args.config:
+        overrides = load_file(args.config)
+        overrides.pop("preset", None)
+        walk("", overrides)
+    return flat + list(args.assignments)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pipeline.sample_scene import write_sample  # JAX-backed: loaded only when run
+    from services.settings import Settings
+
     start = time.perf_counter()
     sample_dir = args.out / "sample"
     with progress_bar("sample") as update:
         write_sample(
             sample_dir,
-            seed=config.seed,
             views=args.views,
             progress=lambda done, total: update(done / total, f"{done}/{total} views"),
         )
-    store = open_store(str(args.out))
-    upload_source(store, JOB, sample_dir / "images")
-    with StageBars(enabled=True) as bars:
-        result = run_job(store.url, JOB, config, on_progress=bars.update)
-    job_dir = args.out.resolve() / "jobs" / JOB
-    print_result(result, job_dir)
+    settings = Settings(data_dir=args.out / "service")
+    with _EmbeddedServer(settings) as server:
+        client = Client(server.url, server.token)
+        overrides = assignments(args)
+        job = _find_or_submit(client, args, sample_dir / "images", overrides)
+        if job["state"] not in FINISHED:
+            job = _follow(client, job)
+        timings = _get_json(client, job, "report/timings.json")
+        metrics = _get_json(client, job, "report/metrics.json")
+    job_dir = settings.data_dir.resolve() / "store" / "jobs" / job["id"]
+    if timings:
+        out_console.print(time_table(timings))
+    if metrics and metrics.get("heldout_views"):
+        out_console.print(quality_table(metrics))
+    line = f"job {job['id']}: {job['state']}"
+    if job["error"]:
+        line += f"; stage {job['error_stage']} failed: {job['error']}"
+    out_console.print(f"{line}; artifacts in {job_dir}")
+    scene = job_dir / "export" / "scene.glb.gz"
+    if scene.is_file():
+        out_console.print(f"scene: {scene}")
+        out_console.print(
+            f"  over REST: KILN_DATA_DIR={settings.data_dir} kiln serve, then GET "
+            f"/v1/jobs/{job['id']}/artifacts/export/scene.glb.gz (the web viewer is not built "
+            "yet)"
+        )
     if (job_dir / "poses" / "sparse").is_dir():
         errors = compare_to_reference(
             read_reference_cameras(job_dir / "poses" / "sparse"),
@@ -66,8 +113,111 @@ def run(args: argparse.Namespace) -> int:
         )
         out_console.print(key_value_table("recovered cameras vs the true ones", errors))
     out_console.print(f"demo finished in {time.perf_counter() - start:.1f} s")
-    if (job_dir / "mesh" / "mesh.ply").is_file():
-        err_console.print(
-            f"mesh: {job_dir / 'mesh' / 'mesh.ply'} (true mesh: {sample_dir / 'mesh.ply'})"
+    return 0 if job["state"] == "succeeded" else 1
+
+
+def _find_or_submit(client: Client, args, photos: Path, overrides: list[str]) -> dict:
+    """The demo's job for these settings: found again by its idempotency key, or created,
+    uploaded and committed now. A failed or cancelled one is restarted (it resumes)."""
+    identity = json.dumps([args.preset, args.views, overrides])
+    body = {
+        "preset": args.preset,
+        "overrides": overrides,
+        "idempotency_key": "demo-" + hashlib.sha256(identity.encode()).hexdigest()[:16],
+    }
+    job = client.call("POST", "/v1/jobs", json=body).json()
+    if job["state"] == "uploading":
+        files = sorted(photos.iterdir())
+        with progress_bar("upload") as update:
+            for done, path in enumerate(files, start=1):
+                with path.open("rb") as handle:
+                    parts = [("files", (path.name, handle))]
+                    client.call("PUT", f"/v1/jobs/{job['id']}/files", files=parts)
+                update(done / len(files), f"{done}/{len(files)} photos")
+        job = client.call("POST", f"/v1/jobs/{job['id']}/commit").json()
+    elif job["state"] in ("failed", "cancelled"):
+        job = client.call("POST", f"/v1/jobs/{job['id']}/restart").json()
+    return job
+
+
+class _Event:
+    """What StageBars reads, made from the job's status."""
+
+    def __init__(self, stage: str, status: str, fraction: float, message: str = ""):
+        self.stage, self.status, self.fraction, self.message = stage, status, fraction, message
+
+
+def _follow(client: Client, job: dict) -> dict:
+    """Poll the job, one progress bar per stage, until it ends."""
+    current, began = None, time.perf_counter()
+    with StageBars() as bars:
+        while job["state"] not in FINISHED:
+            time.sleep(1.0)
+            job = client.call("GET", f"/v1/jobs/{job['id']}").json()
+            stage = job["stage"]
+            if stage and stage != current:
+                if current:
+                    bars.update(_Event(current, "ran", 1.0, f"{time.perf_counter() - began:.1f} s"))
+                current, began = stage, time.perf_counter()
+            if stage:
+                bars.update(_Event(stage, "running", job["percent"] / 100, job["state"]))
+        if current:
+            status = "ran" if job["state"] == "succeeded" else job["state"]
+            bars.update(_Event(current, status, 1.0, f"{time.perf_counter() - began:.1f} s"))
+    return job
+
+
+def _get_json(client: Client, job: dict, key: str) -> dict | None:
+    artifacts = {a["key"] for a in client.call("GET", f"/v1/jobs/{job['id']}/artifacts").json()}
+    if key not in artifacts:
+        return None
+    return client.call("GET", f"/v1/jobs/{job['id']}/artifacts/{key}").json()
+
+
+def _demo_key(repository, path: Path) -> str:
+    """The demo's API key, kept in `path` (mode 600) so that a later run finds its jobs."""
+    if path.is_file() and repository.authenticate(token := path.read_text().strip()):
+        return token
+    _, token = repository.create_key("kiln demo")
+    path.touch(mode=0o600)
+    path.write_text(token + "\n")
+    return token
+
+
+class _EmbeddedServer:
+    """The API with its dispatcher on 127.0.0.1, a free port, in this process; an API key."""
+
+    def __init__(self, settings):
+        self.settings = settings
+
+    def __enter__(self) -> _EmbeddedServer:
+        import uvicorn
+
+        from services.api.app import create_app
+        from services.job_database import JobRepository, create_schema, make_engine
+
+        engine = make_engine(self.settings.database)
+        create_schema(engine)
+        self.token = _demo_key(JobRepository(engine), self.settings.data_dir / "demo-api-key")
+        engine.dispose()
+        with socket.socket() as probe:
+            probe.bind(("127.0.0.1", 0))
+            port = probe.getsockname()[1]
+        self.url = f"http://127.0.0.1:{port}"
+        config = uvicorn.Config(
+            create_app(self.settings), host="127.0.0.1", port=port, log_level="warning"
         )
-    return 0 if result.status != "failed" else 1
+        self.server = uvicorn.Server(config)
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.thread.start()
+        deadline = time.monotonic() + 30
+        while not self.server.started:
+            if time.monotonic() > deadline or not self.thread.is_alive():
+                raise RuntimeError(f"the embedded API did not start on {self.url}")
+            time.sleep(0.05)
+        err_console.print(f"embedded Kiln API at {self.url} (OpenAPI at {self.url}/docs)")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=30)
