@@ -10,9 +10,10 @@ Parameters are unbounded logits `p`; a code is `u = sigmoid(p)` quantised to 8 b
 straight-through estimator, `q = round(255 u) / 255 + (u - stop_gradient(u))`, so the forward pass
 always renders the 8-bit values the exported file will hold (and the gradient is that of `u`).
 The loss is Barron's (2019) robust loss at alpha = 0, `log(0.5 (x / c)^2 + 1)` with c = 1/5, per
-channel, averaged over a batch of pixels drawn uniformly from all views. Adam (decoupled weight
-decay) with the learning rate decaying log-linearly from `lr_init` to `lr_final` (BakedSDF:
-1e-3 -> 1e-4 -> 1e-5 over 150k steps, 1e-4 at the middle).
+channel, averaged over a batch of pixels drawn uniformly from all views. Adam (lazy: it updates
+the batch's vertices only, see below; decoupled weight decay), the learning rate decaying
+log-linearly from `lr_init` to `lr_final` (BakedSDF: 1e-3 -> 1e-4 -> 1e-5 over 150k steps,
+1e-4 at the middle).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from pipeline.cameras import Camera
 from pipeline.config import AppearanceConfig
 from pipeline.rasteriser import Raster
 from pipeline.rays import camera_rays
-from pipeline.spherical_gaussians import NEAR_LOBES, interpolate, lobe_mask, shade
+from pipeline.spherical_gaussians import KEYS, NEAR_LOBES, interpolate, lobe_mask, shade
 
 ROBUST_SCALE = 0.2  # Barron's c
 
@@ -121,7 +122,7 @@ def init_params(vertex_count: int, diffuse: np.ndarray, clear: np.ndarray, seed:
 
 def render(params_codes: dict, batch: dict) -> jnp.ndarray:
     """RGB [N, 3] of a batch of pixels (dict of Pixels' fields) from codes."""
-    vertex_codes = {key: params_codes[key] for key in ("diffuse", "mean", "colour", "sharpness")}
+    vertex_codes = {key: params_codes[key] for key in KEYS}
     at_pixels = interpolate(vertex_codes, batch["corners"], batch["barycentric"])
     rgb = shade(at_pixels, batch["dirs"], lobe_mask(batch["near"]))
     return jnp.where(batch["hit"][:, None], rgb, params_codes["clear"])
@@ -132,9 +133,23 @@ def robust_loss(residual: jnp.ndarray, scale: float = ROBUST_SCALE) -> jnp.ndarr
     return jnp.log(0.5 * jnp.square(residual / scale) + 1.0)
 
 
+def render_params(params: dict, batch: dict) -> jnp.ndarray:
+    """`render(codes(params), batch)`, with the codes made only at the batch's face corners
+    (sigmoid and rounding are per element, so it is the same image): a step's cost then grows
+    with the batch, not with the mesh."""
+    corners = batch["corners"]
+    at_corners = codes({key: params[key][corners] for key in KEYS})  # [N, 3, ...]
+    at_pixels = {
+        key: jnp.einsum("nk,nk...->n...", batch["barycentric"], value)
+        for key, value in at_corners.items()
+    }
+    rgb = shade(at_pixels, batch["dirs"], lobe_mask(batch["near"]))
+    return jnp.where(batch["hit"][:, None], rgb, codes({"clear": params["clear"]})["clear"])
+
+
 def loss_fn(params: dict, batch: dict) -> tuple[jnp.ndarray, jnp.ndarray]:
     """(robust loss, MSE) of a batch."""
-    rgb = render(codes(params), batch)
+    rgb = render_params(params, batch)
     residual = rgb - batch["rgb"]
     return jnp.mean(robust_loss(residual)), jnp.mean(jnp.square(residual))
 
@@ -175,11 +190,10 @@ def fit_appearance(
     progress: Callable[[FitProgress], None] | None = None,
 ) -> FitResult:
     """Optimise `initial` logits (init_params) against every pixel for `config.steps` steps."""
-    optimizer = optax.adamw(learning_rate(config), weight_decay=config.weight_decay)
     data = {name: jnp.asarray(getattr(pixels, name)) for name in Pixels.__annotations__}
     params = jax.tree_util.tree_map(jnp.asarray, initial)
-    state = optimizer.init(params)
-    step_fn = _make_step(optimizer, config.batch_pixels, len(pixels))
+    state = init_lazy_adam(params)
+    step_fn = _make_step(config, len(pixels))
     root = jax.random.PRNGKey(seed)
     result = FitResult(params)
     start = window = time.perf_counter()
@@ -201,12 +215,60 @@ def fit_appearance(
     return result
 
 
-def _make_step(optimizer, batch_pixels: int, count: int):
+# --- lazy Adam ------------------------------------------------------------------------------
+# A step touches the vertices of its batch's faces only (at most 3 per pixel): Adam updates
+# those rows, their moments and (decoupled) weight decay, and leaves the rest as they are, as
+# TensorFlow's LazyAdam does. Dense Adam would read and write every vertex's 24 parameters and
+# two moments on every step, a cost that grows with the mesh (about 80 ms a step for 1M
+# vertices here) where this one grows with the batch. The difference: an untouched row's
+# moments do not decay meanwhile.
+
+B1, B2, EPS = 0.9, 0.999, 1e-8
+
+
+def init_lazy_adam(params: dict) -> dict:
+    def zeros():
+        return jax.tree_util.tree_map(jnp.zeros_like, params)
+
+    return {"m": zeros(), "v": zeros(), "step": jnp.zeros((), jnp.int32)}
+
+
+def _adam(p, g, m, v, lr, t, weight_decay):
+    m = B1 * m + (1 - B1) * g
+    v = B2 * v + (1 - B2) * g * g
+    m_hat, v_hat = m / (1 - B1**t), v / (1 - B2**t)
+    return p - lr * (m_hat / (jnp.sqrt(v_hat) + EPS) + weight_decay * p), m, v
+
+
+def _make_step(config: AppearanceConfig, count: int):
+    schedule = learning_rate(config)
+
     def step(params, state, data, key):
-        index = jax.random.randint(key, (batch_pixels,), 0, count)
+        index = jax.random.randint(key, (config.batch_pixels,), 0, count)
         batch = {name: value[index] for name, value in data.items()}
-        (loss, mse), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch)
-        updates, state = optimizer.update(grads, state, params)
-        return optax.apply_updates(params, updates), state, loss, mse
+        flat = batch["corners"].reshape(-1)
+        vertex_count = params["diffuse"].shape[0]
+        # The batch's vertices, padded with an out-of-range id (gathers clamp, scatters drop).
+        rows, local = jnp.unique(flat, size=flat.size, fill_value=vertex_count, return_inverse=True)
+        sub = {key: params[key][rows] for key in KEYS} | {"clear": params["clear"]}
+        local_batch = batch | {"corners": local.reshape(-1, 3).astype(jnp.int32)}
+        (loss, mse), grads = jax.value_and_grad(loss_fn, has_aux=True)(sub, local_batch)
+        t = state["step"] + 1
+        lr = schedule(state["step"])
+        new_params, new_m, new_v = dict(params), dict(state["m"]), dict(state["v"])
+        for key in KEYS:
+            p, m, v = _adam(
+                sub[key], grads[key], state["m"][key][rows], state["v"][key][rows], lr, t,
+                config.weight_decay,
+            )  # fmt: skip
+            new_params[key] = params[key].at[rows].set(p, mode="drop")
+            new_m[key] = state["m"][key].at[rows].set(m, mode="drop")
+            new_v[key] = state["v"][key].at[rows].set(v, mode="drop")
+        p, m, v = _adam(
+            params["clear"], grads["clear"], state["m"]["clear"], state["v"]["clear"], lr, t,
+            config.weight_decay,
+        )  # fmt: skip
+        new_params["clear"], new_m["clear"], new_v["clear"] = p, m, v
+        return new_params, {"m": new_m, "v": new_v, "step": t}, loss, mse
 
     return jax.jit(step, donate_argnums=(0, 1))

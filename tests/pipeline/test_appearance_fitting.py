@@ -102,3 +102,12 @@ def test_fitting_recovers_a_rendered_appearance(specular):
     )
     assert psnr > start + 10 and psnr > (30 if specular else 35), (start, psnr)
     assert [h.step for h in result.history] == [100, 200, 300, 400]
+
+
+def test_rendering_from_logits_at_the_corners_equals_rendering_from_all_codes():
+    vertices, faces, cameras = _scene(views=2)
+    params = _true_params(vertices, specular=True)
+    pixels = _pixels(vertices, faces, cameras, params)
+    batch = {k: jnp.asarray(getattr(pixels, k)) for k in af.Pixels.__annotations__}
+    whole = np.asarray(af.render(af.codes(params), batch))
+    assert np.array_equal(np.asarray(af.render_params(params, batch)), whole)
