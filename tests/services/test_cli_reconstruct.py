@@ -43,24 +43,26 @@ def first_run(dataset, tmp_path_factory):
 
 def test_json_summary(first_run):
     code, summary, out = first_run
-    assert code == 0 and summary["status"] == "incomplete" and summary["job_id"] == "sphere"
+    assert code == 0 and summary["status"] == "succeeded" and summary["job_id"] == "sphere"
     stages = {row["stage"]: row["status"] for row in summary["timings"]["stages"]}
-    assert all(stages[s] == "ran" for s in ("ingest", "poses", "field", "grid", "mesh"))
-    assert stages["export"] == "not built" and "export/scene.glb.gz" in summary["not_produced"]
+    assert set(stages.values()) == {"ran"} and summary["not_produced"] == []
     assert math.isfinite(summary["figures"]["field"]["heldout_psnr"])
     job = out / "jobs" / "sphere"
     assert summary["artifacts"] == str(job.resolve())
     assert (job / "report" / "timings.json").is_file() and (job / "field" / "params.npz").is_file()
     assert (job / "mesh" / "mesh.ply").is_file() and summary["figures"]["mesh"]["faces"] > 0
+    assert (job / "export" / "scene.glb.gz").is_file()
+    assert (job / "report" / "metrics.json").is_file()
 
 
 def test_rerun_prints_the_time_table_from_cached_stages(first_run, dataset, capsys):
     _, _, out = first_run
     assert main(["reconstruct", str(dataset), "--out", str(out), *FAST]) == 0
     text = " ".join(capsys.readouterr().out.split())
-    for expected in ("time per stage", "cached", "not built", "BOG h", "Table 10", "60.1"):
+    for expected in ("time per stage", "cached", "BOG h", "Table 10", "60.1", "held-out PSNR"):
         assert expected in text, expected
-    assert "not produced yet: export/scene.glb.gz" in text and "held-out PSNR" in text
+    assert "held-out quality" in text and "mesh, after 8-bit export" in text
+    assert f"scene: {out.resolve() / 'jobs' / 'sphere' / 'export' / 'scene.glb.gz'}" in text
 
 
 def test_two_photos_fail_naming_the_stage(tmp_path, capsys):
