@@ -31,7 +31,7 @@ from pipeline.cameras import Camera
 from pipeline.config import AppearanceConfig
 from pipeline.rasteriser import Raster
 from pipeline.rays import camera_rays
-from pipeline.spherical_gaussians import KEYS, NEAR_LOBES, interpolate, lobe_mask, shade
+from pipeline.spherical_gaussians import KEYS, NEAR_LOBES, lobe_mask, shade
 
 ROBUST_SCALE = 0.2  # Barron's c
 
@@ -120,23 +120,16 @@ def init_params(vertex_count: int, diffuse: np.ndarray, clear: np.ndarray, seed:
 # --- rendering and the loss -----------------------------------------------------------------
 
 
-def render(params_codes: dict, batch: dict) -> jnp.ndarray:
-    """RGB [N, 3] of a batch of pixels (dict of Pixels' fields) from codes."""
-    vertex_codes = {key: params_codes[key] for key in KEYS}
-    at_pixels = interpolate(vertex_codes, batch["corners"], batch["barycentric"])
-    rgb = shade(at_pixels, batch["dirs"], lobe_mask(batch["near"]))
-    return jnp.where(batch["hit"][:, None], rgb, params_codes["clear"])
-
-
 def robust_loss(residual: jnp.ndarray, scale: float = ROBUST_SCALE) -> jnp.ndarray:
     """Barron's general loss at alpha = 0 (Cauchy / Lorentzian), elementwise."""
     return jnp.log(0.5 * jnp.square(residual / scale) + 1.0)
 
 
 def render_params(params: dict, batch: dict) -> jnp.ndarray:
-    """`render(codes(params), batch)`, with the codes made only at the batch's face corners
-    (sigmoid and rounding are per element, so it is the same image): a step's cost then grows
-    with the batch, not with the mesh."""
+    """RGB [N, 3] of a batch of pixels (a dict of Pixels' fields) from the logits: the 8-bit
+    codes, made only at the batch's face corners (sigmoid and rounding are per element, so the
+    image is the one the whole mesh's codes give, and a step's cost grows with the batch, not
+    the mesh), interpolated and shaded as the viewer does."""
     corners = batch["corners"]
     at_corners = codes({key: params[key][corners] for key in KEYS})  # [N, 3, ...]
     at_pixels = {

@@ -7,6 +7,7 @@ dataset is a broken set-up, not a reason to skip.
 
 import os
 from pathlib import Path
+from typing import NoReturn
 
 import pytest
 
@@ -15,13 +16,18 @@ def _in_ci() -> bool:
     return os.environ.get("CI", "").lower() in ("1", "true", "yes")
 
 
+def unavailable(message: str) -> NoReturn:
+    """Something a test needs is missing (a dataset, a tool, a server): skip, saying what; under
+    CI=true fail instead, since there a missing part is a broken set-up."""
+    if _in_ci():
+        pytest.fail(message + "; CI must provide it")
+    pytest.skip(message)
+
+
 @pytest.fixture(scope="session")
 def lego_dir() -> Path:
     root = os.environ.get("KILN_DATASETS")
     path = Path(root) / "lego" if root else None
     if path is None or not (path / "transforms_train.json").exists():
-        message = f"NeRF-synthetic lego not found (KILN_DATASETS={root!r})"
-        if _in_ci():
-            pytest.fail(message + "; CI must provide it")
-        pytest.skip(message)
+        unavailable(f"NeRF-synthetic lego not found (KILN_DATASETS={root!r})")
     return path

@@ -17,9 +17,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
-import pytest
-
-from tests.conftest import _in_ci
+from tests.conftest import unavailable
 
 RUNNER = Path(__file__).resolve().parent / "tools" / "validate_gltf.mjs"
 _PACKAGE_MISSING = 3  # the runner's exit status when gltf-validator is not installed
@@ -49,10 +47,7 @@ def validate_or_skip(path: Path) -> dict:
     try:
         return validate(path)
     except ValidatorMissing as missing:
-        message = f"glTF validator not available: {missing}"
-        if _in_ci():
-            pytest.fail(message + "; CI must provide it")
-        pytest.skip(message)
+        unavailable(f"glTF validator not available: {missing}")
 
 
 def messages(report: dict, max_severity: int = 3) -> list[str]:

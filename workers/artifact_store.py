@@ -26,6 +26,8 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any, BinaryIO
 
+import numpy as np
+
 from pipeline.errors import ConfigError, InputError
 
 DEFAULT_CHUNK_SIZE = 1 << 20
@@ -132,6 +134,12 @@ class ArtifactStore(ABC):
         text = json.dumps(obj, indent=2, sort_keys=True, allow_nan=False, ensure_ascii=False)
         self.put_bytes(key, (text + "\n").encode("utf-8"))
 
+    def put_arrays(self, key: str, **arrays: Any) -> None:
+        """Store named numpy arrays as one uncompressed `.npz`."""
+        buffer = io.BytesIO()
+        np.savez(buffer, **{name: np.asarray(value) for name, value in arrays.items()})
+        self.put_bytes(key, buffer.getvalue())
+
     def get_bytes(self, key: str) -> bytes:
         """Return the whole object at `key`; raises `ArtifactNotFound` if there is none."""
         return self._get_bytes(check_key(key))
@@ -149,6 +157,11 @@ class ArtifactStore(ABC):
     def get_json(self, key: str) -> Any:
         """Return the JSON object stored at `key` (see `put_json`)."""
         return json.loads(self.get_bytes(key))
+
+    def get_arrays(self, key: str) -> dict[str, np.ndarray]:
+        """The arrays stored at `key` by `put_arrays`, by name."""
+        with np.load(io.BytesIO(self.get_bytes(key))) as data:
+            return {name: data[name] for name in data.files}
 
     def open_stream(self, key: str, chunk_size: int = DEFAULT_CHUNK_SIZE) -> Iterator[bytes]:
         """Return an iterator over the object at `key` in chunks of at most `chunk_size` bytes.

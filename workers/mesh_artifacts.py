@@ -4,8 +4,6 @@ vertices [n, 3] float32 in normalised scene coordinates, faces [m, 3] int32) bes
 
 from __future__ import annotations
 
-import io
-
 import numpy as np
 import trimesh
 
@@ -18,9 +16,7 @@ def put_mesh(
 ) -> trimesh.Trimesh:
     """Write both files; returns the mesh (unprocessed) for figures such as watertightness."""
     vertices, faces = vertices.astype(np.float32), faces.astype(np.int32)
-    buffer = io.BytesIO()
-    np.savez(buffer, vertices=vertices, faces=faces)
-    store.put_bytes(job_key(job_id, f"{folder}/mesh.npz"), buffer.getvalue())
+    store.put_arrays(job_key(job_id, f"{folder}/mesh.npz"), vertices=vertices, faces=faces)
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     store.put_bytes(job_key(job_id, f"{folder}/mesh.ply"), mesh.export(file_type="ply"))
     return mesh
@@ -28,5 +24,5 @@ def put_mesh(
 
 def get_mesh(store: ArtifactStore, job_id: str, folder: str) -> tuple[np.ndarray, np.ndarray]:
     """(vertices, faces) of `<folder>/mesh.npz`."""
-    with np.load(io.BytesIO(store.get_bytes(job_key(job_id, f"{folder}/mesh.npz")))) as data:
-        return data["vertices"], data["faces"]
+    arrays = store.get_arrays(job_key(job_id, f"{folder}/mesh.npz"))
+    return arrays["vertices"], arrays["faces"]

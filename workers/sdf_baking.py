@@ -91,12 +91,6 @@ def visibility_on_ray(
 # --- values -------------------------------------------------------------------------------
 
 
-def _npz(arrays: dict[str, np.ndarray]) -> bytes:
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    return buffer.getvalue()
-
-
 def block_name(block) -> str:
     """A block's name in the stored values: `b_<i>_<j>_<k>`."""
     return "b_{}_{}_{}".format(*(int(b) for b in block))
@@ -116,7 +110,7 @@ def _evaluate_task(fn, grid, blocks, config: MeshConfig, store_url: str, key: st
         )
         arrays[block_name(block)] = values.values
         points += int(values.evaluated.sum())
-    open_store(store_url).put_bytes(key, _npz(arrays))
+    open_store(store_url).put_arrays(key, **arrays)
     return stamp(start, key=key, blocks=[tuple(int(b) for b in x) for x in blocks], points=points)
 
 
@@ -159,6 +153,7 @@ def evaluate_on_ray(
 @ray.remote(**_RETRY)
 def _mesh_task(grid, store_url: str, key: str, masks: dict, level: float) -> dict:
     start = time.perf_counter()
+    # np.load reads an .npz lazily: only the blocks being re-meshed are decoded.
     with np.load(io.BytesIO(open_store(store_url).get_bytes(key))) as stored:
         meshes = {
             block: march_block(

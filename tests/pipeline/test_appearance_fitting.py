@@ -9,6 +9,7 @@ from pipeline.cameras import Camera, look_at
 from pipeline.config import AppearanceConfig
 from pipeline.rasteriser import rasterise
 from pipeline.raycast import RayCaster
+from pipeline.reference_renderer import shade_codes
 from pipeline.spherical_gaussians import near_faces
 
 
@@ -79,7 +80,7 @@ def _pixels(vertices, faces, cameras, params) -> af.Pixels:
         parts.append(af.view_pixels(rasterise(caster, camera), camera, blank, faces, near))
     pixels = af.concatenate(parts)
     batch = {k: jnp.asarray(getattr(pixels, k)) for k in af.Pixels.__annotations__}
-    rgb = np.asarray(af.render(af.codes(params), batch))
+    rgb = np.asarray(af.render_params(params, batch))
     return af.Pixels(**{**{k: getattr(pixels, k) for k in af.Pixels.__annotations__}, "rgb": rgb})
 
 
@@ -95,19 +96,26 @@ def test_fitting_recovers_a_rendered_appearance(specular):
     )
     result = af.fit_appearance(pixels, initial, config)
     batch = {k: jnp.asarray(getattr(pixels, k)) for k in af.Pixels.__annotations__}
-    fitted = np.asarray(af.render(af.codes(result.params), batch))
+    fitted = np.asarray(af.render_params(result.params, batch))
     psnr = -10 * np.log10(np.mean((fitted - pixels.rgb) ** 2))
     start = -10 * np.log10(
-        np.mean((np.asarray(af.render(af.codes(initial), batch)) - pixels.rgb) ** 2)
+        np.mean((np.asarray(af.render_params(initial, batch)) - pixels.rgb) ** 2)
     )
     assert psnr > start + 10 and psnr > (30 if specular else 35), (start, psnr)
     assert [h.step for h in result.history] == [100, 200, 300, 400]
 
 
-def test_rendering_from_logits_at_the_corners_equals_rendering_from_all_codes():
-    vertices, faces, cameras = _scene(views=2)
+def test_training_renders_what_the_reference_renderer_draws_from_the_codes():
+    vertices, faces, cameras = _scene(views=1)
     params = _true_params(vertices, specular=True)
-    pixels = _pixels(vertices, faces, cameras, params)
+    camera, near = cameras[0], near_faces(vertices, faces)
+    raster = rasterise(RayCaster(vertices, faces, threads=1), camera)
+    blank = np.zeros((camera.height, camera.width, 3), np.float32)
+    pixels = af.view_pixels(raster, camera, blank, faces, near)
     batch = {k: jnp.asarray(getattr(pixels, k)) for k in af.Pixels.__annotations__}
-    whole = np.asarray(af.render(af.codes(params), batch))
-    assert np.array_equal(np.asarray(af.render_params(params, batch)), whole)
+    trained = np.asarray(af.render_params(params, batch)).reshape(blank.shape)
+    codes = {key: np.asarray(value) for key, value in af.codes(params).items()}
+    clear = codes.pop("clear")
+    drawn = shade_codes(codes, faces, near, clear, raster, camera)
+    assert raster.covered.mean() > 0.2
+    assert np.allclose(trained, drawn, atol=1e-6)

@@ -19,6 +19,7 @@ from pipeline.lpips import (
     lpips,
     lpips_batch,
 )
+from tests.conftest import unavailable
 
 SIZE = 96  # one image size for most tests, so the jitted core compiles few times
 
@@ -28,9 +29,7 @@ def weights() -> LpipsWeights:
     try:
         return load_weights()
     except FileNotFoundError as error:
-        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
-            pytest.fail(f"{error}; CI must install them")
-        pytest.skip(str(error))
+        unavailable(str(error))
 
 
 def _smooth_image(height: int, width: int) -> np.ndarray:

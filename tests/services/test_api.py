@@ -205,3 +205,20 @@ def test_a_job_runs_in_a_driver_process_and_fails_with_its_stage(tmp_path):
     assert status["started_at"] and status["finished_at"]
     assert table.status_code == 200 and "| ingest | ran |" in table.text
     assert "| poses | failed |" in table.text
+
+
+def test_the_job_byte_limit_refuses_a_request_and_keeps_nothing_of_it(tmp_path):
+    photos = {f"p{k}.jpg": jpeg(k) for k in range(3)}
+    limit = len(photos["p0.jpg"]) + len(photos["p1.jpg"]) + 10
+    settings = make_settings(tmp_path, max_upload_bytes=limit)
+    token, _, _ = keys(settings)
+    with TestClient(create_app(settings, dispatch=False)) as client:
+        job = new_job(client, token)
+        first = {name: photos[name] for name in ("p0.jpg", "p1.jpg")}
+        assert put_files(client, token, job["id"], first).status_code == 200
+        response = put_files(client, token, job["id"], {"p2.jpg": photos["p2.jpg"]})
+        assert response.status_code == 413 and "would pass" in response.json()["detail"]
+        status = client.get(f"/v1/jobs/{job['id']}", headers=auth(token)).json()
+    assert status["upload_files"] == 2 and status["upload_bytes"] == limit - 10
+    folder = settings.data_dir / "store" / "jobs" / job["id"] / "upload"
+    assert sorted(p.name for p in folder.iterdir()) == ["p0.jpg", "p1.jpg"]

@@ -25,7 +25,7 @@ from services.job_database import (
     make_engine,
 )
 from services.job_models import STATES, ApiKey, Base, Job, JobFile
-from tests.conftest import _in_ci
+from tests.conftest import unavailable
 
 POSTGRES_URLS = (
     "postgresql+psycopg://postgres@127.0.0.1:5432/test",
@@ -73,10 +73,7 @@ def postgres_url():
     admin_url = _postgres_admin_url()
     if admin_url is None:
         tried = os.environ.get("KILN_TEST_POSTGRES_URL") or " or ".join(POSTGRES_URLS)
-        message = f"no PostgreSQL server at {tried}"
-        if _in_ci():
-            pytest.fail(message + "; CI must provide it")
-        pytest.skip(message)
+        unavailable(f"no PostgreSQL server at {tried}")
     name = f"kiln_test_{uuid.uuid4().hex[:12]}"
     admin = create_engine(admin_url, isolation_level="AUTOCOMMIT")
     with admin.connect() as connection:

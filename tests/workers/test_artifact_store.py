@@ -20,6 +20,7 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import boto3
+import numpy as np
 import pytest
 from botocore.exceptions import ClientError, EndpointConnectionError
 from botocore.stub import Stubber
@@ -194,6 +195,19 @@ def test_json_round_trip_is_deterministic(store: ArtifactStore) -> None:
     store.put_json("jobs/j1/poses/done.json", dict(reversed(list(manifest.items()))))
     assert store.get_bytes("jobs/j1/poses/done.json") == first
     assert json.loads(first) == manifest
+
+
+def test_arrays_round_trip_with_names_dtypes_and_shapes(store: ArtifactStore) -> None:
+    arrays = {
+        "vertices": np.arange(12, dtype=np.float32).reshape(4, 3),
+        "faces": np.array([[0, 1, 2], [0, 2, 3]], np.int32),
+        "near": np.array([True, False]),
+    }
+    store.put_arrays("jobs/j1/mesh/mesh.npz", **arrays)
+    back = store.get_arrays("jobs/j1/mesh/mesh.npz")
+    assert set(back) == set(arrays)
+    for name, value in arrays.items():
+        assert back[name].dtype == value.dtype and np.array_equal(back[name], value)
 
 
 def test_put_json_refuses_nan(store: ArtifactStore) -> None:

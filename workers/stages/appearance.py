@@ -14,7 +14,6 @@ Figures: vertices, faces, near_share, pixels, steps, train_psnr, pixels_per_s, f
 
 from __future__ import annotations
 
-import io
 import tempfile
 from pathlib import Path
 
@@ -79,8 +78,8 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
 
     result = fit_appearance(pixels, initial, settings, seed=config.seed, progress=report)
     codes = to_uint8(result.params)
-    _put_npz(store, job_key(job_id, f"{FOLDER}/codes.npz"), near=near, **codes)
-    _put_npz(store, job_key(job_id, f"{FOLDER}/params.npz"), **result.params)
+    store.put_arrays(job_key(job_id, f"{FOLDER}/codes.npz"), near=near, **codes)
+    store.put_arrays(job_key(job_id, f"{FOLDER}/params.npz"), **result.params)
     history = [vars(h) for h in result.history]
     store.put_json(job_key(job_id, f"{FOLDER}/fit.json"), {"history": history})
     last = result.history[-1]
@@ -96,9 +95,3 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
         SUBTASKS: rasterising.subtasks(),
         "note": f"{settings.steps} steps, train PSNR {last.psnr:.1f} dB",
     }
-
-
-def _put_npz(store: ArtifactStore, key: str, **arrays: np.ndarray) -> None:
-    buffer = io.BytesIO()
-    np.savez(buffer, **{name: np.asarray(value) for name, value in arrays.items()})
-    store.put_bytes(key, buffer.getvalue())

@@ -51,8 +51,8 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
     params, specs, _ = load_trained_field(store, job_id, config)
     asset = load_asset(store, job_id)
     exported = decode_glb(store.get_bytes(job_key(job_id, "export/scene.glb")))
-    with np.load(io.BytesIO(store.get_bytes(job_key(job_id, "appearance/params.npz")))) as data:
-        fitted = {key: jnp.asarray(data[key]) for key in data.files}
+    stored = store.get_arrays(job_key(job_id, "appearance/params.npz"))
+    fitted = {key: jnp.asarray(value) for key, value in stored.items()}
     unquantised = {k: np.asarray(v) for k, v in params_codes(fitted, quantised=False).items()}
     clear = unquantised.pop("clear")
     caster = RayCaster(asset.vertices, asset.faces.astype(np.int32))

@@ -10,8 +10,6 @@ faces, primitives.
 
 from __future__ import annotations
 
-import io
-
 import numpy as np
 
 from pipeline.baked_asset import BakedAsset
@@ -28,9 +26,9 @@ FOLDER = "export"
 def load_asset(store: ArtifactStore, job_id: str) -> BakedAsset:
     """The job's baked asset from `simplify/` and `appearance/` (before encoding)."""
     vertices, faces = get_mesh(store, job_id, "simplify")
-    with np.load(io.BytesIO(store.get_bytes(job_key(job_id, "appearance/codes.npz")))) as data:
-        codes = {key: data[key] for key in KEYS}
-        near, clear = data["near"], data["clear"]
+    data = store.get_arrays(job_key(job_id, "appearance/codes.npz"))
+    codes = {key: data[key] for key in KEYS}
+    near, clear = data["near"], data["clear"]
     transform = store.get_json(job_key(job_id, "field/field.json"))["transform"]
     return BakedAsset(
         vertices.astype(np.float32),

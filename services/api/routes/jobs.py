@@ -96,17 +96,25 @@ def upload_files(
         for done in stored:
             store.delete(job_key(job.id, f"upload/{done.name}"))
         raise HTTPException(err.status, str(err)) from None
-    known = {f.name for f in repository.files(job.id)}
-    if len(known | {s.name for s in stored}) > settings.max_images:
+    # Limits on the job as a whole. A refusal drops the names this request added; a name it
+    # replaced already holds the new photo in the store, so the record follows it.
+    previous = {f.name: f.size for f in repository.files(job.id)}
+    after = previous | {s.name: s.size for s in stored}
+    refusal = None
+    if len(after) > settings.max_images:
+        refusal = f"a job takes at most {settings.max_images} photos"
+    elif sum(after.values()) > settings.max_upload_bytes:
+        refusal = f"the job's upload would pass {settings.max_upload_bytes:,} bytes"
+    if refusal:
         for done in stored:
-            if done.name not in known:
+            if done.name in previous:
+                repository.add_file(job.id, done.name, done.size, done.sha256)
+            else:
                 store.delete(job_key(job.id, f"upload/{done.name}"))
-        raise HTTPException(413, f"a job takes at most {settings.max_images} photos")
+        raise HTTPException(413, refusal)
     for done in stored:
         repository.add_file(job.id, done.name, done.size, done.sha256)
     updated = repository.job(job.id)
-    if updated.upload_bytes > settings.max_upload_bytes:
-        raise HTTPException(413, f"the job's upload passed {settings.max_upload_bytes:,} bytes")
     return UploadPublic(
         stored=[FilePublic(name=s.name, size=s.size, sha256=s.sha256) for s in stored],
         upload_files=updated.upload_files,
