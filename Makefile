@@ -1,6 +1,6 @@
 # Kiln: the two commands a fresh clone needs are `make demo` and `make test`.
 # Everything they need is installed here: the virtual environment and Python packages
-# (pyproject.toml). Later stages add the system and npm packages their tests need.
+# (pyproject.toml), the npm package and the Debian package the tests need.
 
 PYTHON ?= python3
 VENV ?= .venv
@@ -18,19 +18,23 @@ GLTF_VALIDATOR := gltf-validator@2.0.0-dev.3.10
 TOOLS := .tools
 GLTF_VALIDATOR_STAMP := $(TOOLS)/.$(GLTF_VALIDATOR)-installed
 
-.PHONY: demo test lint install clean
+# Headless Chromium for the viewer's and the dashboard's tests and `kiln bench viewer`:
+# Debian's package, installed when missing (as root, or through sudo).
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+
+.PHONY: demo test lint install clean chromium
 
 demo: $(STAMP)
 	$(BIN)/kiln demo
 
-test: $(STAMP) $(GLTF_VALIDATOR_STAMP)
+test: $(STAMP) $(GLTF_VALIDATOR_STAMP) chromium
 	$(BIN)/python -m pytest
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-install: $(STAMP) $(GLTF_VALIDATOR_STAMP)
+install: $(STAMP) $(GLTF_VALIDATOR_STAMP) chromium
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "Kiln needs Python >= 3.11; set PYTHON=python3.11"'
@@ -49,6 +53,12 @@ $(STAMP): pyproject.toml
 $(GLTF_VALIDATOR_STAMP):
 	npm install --prefix $(TOOLS) --no-audit --no-fund --save-exact $(GLTF_VALIDATOR)
 	touch $@
+
+chromium:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  echo "installing Debian's chromium (viewer and dashboard tests)" && \
+	  $(SUDO) apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq chromium; }
 
 clean:
 	rm -rf $(VENV) $(TOOLS) kiln-data .pytest_cache

@@ -81,6 +81,24 @@ class Camera:
             self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, width, height, self.c2w
         )
 
+    def to_dict(self, name: str | None = None) -> dict:
+        """JSON-able: intrinsics, size and `c2w` as 3 rows of 4 (the viewer reads this too)."""
+        out = {"name": name} if name is not None else {}
+        out.update(fx=self.fx, fy=self.fy, cx=self.cx, cy=self.cy)
+        out.update(width=self.width, height=self.height, c2w=self.c2w.tolist())
+        return {k: float(v) if isinstance(v, np.floating) else v for k, v in out.items()}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> Camera:
+        """The inverse of `to_dict` (a `name` is ignored)."""
+        keys = ("fx", "fy", "cx", "cy")
+        return cls(
+            *(float(data[k]) for k in keys),
+            int(data["width"]),
+            int(data["height"]),
+            np.asarray(data["c2w"], dtype=np.float64),
+        )
+
     def with_pose(self, c2w: np.ndarray) -> Camera:
         """The same intrinsics at another pose."""
         return Camera(self.fx, self.fy, self.cx, self.cy, self.width, self.height, c2w)

@@ -12,6 +12,7 @@ stage score these images against held-out photos.
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
+from dataclasses import replace
 
 import jax
 import jax.numpy as jnp
@@ -21,7 +22,7 @@ from pipeline.baked_asset import BakedAsset
 from pipeline.cameras import Camera
 from pipeline.rasteriser import Raster, rasterise
 from pipeline.raycast import RayCaster
-from pipeline.rays import camera_rays
+from pipeline.rays import camera_rays, subpixel_offsets
 from pipeline.spherical_gaussians import interpolate, lobe_mask, shade
 
 
@@ -52,15 +53,37 @@ def shade_codes(
     if hit.any():
         _, dirs = camera_rays(camera)
         ids = face[hit]
+        count = len(ids)
+        # Padded to a power of two, so that views with other hit counts reuse the compiled step.
+        size = max(1024, 1 << (count - 1).bit_length())
         rgb = _shade_pixels(
             {k: jnp.asarray(v, jnp.float32) for k, v in codes.items()},
-            jnp.asarray(faces[ids].astype(np.int32)),
-            jnp.asarray(raster.barycentric.reshape(-1, 3)[hit]),
-            jnp.asarray(dirs.reshape(-1, 3)[hit].astype(np.float32)),
-            jnp.asarray(near[ids]),
+            jnp.asarray(_pad(faces[ids].astype(np.int32), size)),
+            jnp.asarray(_pad(raster.barycentric.reshape(-1, 3)[hit], size)),
+            jnp.asarray(_pad(dirs.reshape(-1, 3)[hit].astype(np.float32), size)),
+            jnp.asarray(_pad(near[ids], size)),
         )
-        image[hit] = np.asarray(rgb)
+        image[hit] = np.asarray(rgb)[:count]
     return image.reshape(camera.height, camera.width, 3)
+
+
+def _pad(values: np.ndarray, size: int) -> np.ndarray:
+    """`values` [N, ...] with zero rows appended up to `size` rows."""
+    padding = [(0, size - len(values))] + [(0, 0)] * (values.ndim - 1)
+    return np.pad(values, padding)
+
+
+def render_supersampled(asset: BakedAsset, camera: Camera, subrays: int = 16) -> np.ndarray:
+    """[H, W, 3] the mean of `subrays` images whose pixels sample the stratified sub-pixel
+    offsets of pipeline/rays.subpixel_offsets instead of the centres: the supersampled picture
+    that the viewer's temporal anti-aliasing converges to (it visits the same offsets)."""
+    caster = RayCaster(asset.vertices, asset.faces.astype(np.int32))
+    total = np.zeros((camera.height, camera.width, 3), np.float64)
+    for du, dv in subpixel_offsets(subrays):
+        # Pixel centres of this camera look through (i + du, j + dv) of the original one.
+        shifted = replace(camera, cx=camera.cx + 0.5 - du, cy=camera.cy + 0.5 - dv)
+        total += shade_raster(asset, rasterise(caster, shifted), shifted)
+    return (total / subrays).astype(np.float32)
 
 
 def render_views(asset: BakedAsset, cameras: Iterable[Camera]) -> Iterator[np.ndarray]:

@@ -31,3 +31,23 @@ def lego_dir() -> Path:
     if path is None or not (path / "transforms_train.json").exists():
         unavailable(f"NeRF-synthetic lego not found (KILN_DATASETS={root!r})")
     return path
+
+
+@pytest.fixture(scope="session")
+def chromium_executable() -> str:
+    """Headless Chromium for the viewer's and the dashboard's tests (make install installs
+    Debian's `chromium`)."""
+    from workers.headless_chromium import find_chromium
+
+    path = find_chromium()
+    if path is None:
+        unavailable("Chromium not found (make install installs Debian's chromium)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def shots_dir() -> Path:
+    """Where tests save screenshots to look at: $KILN_SHOTS_DIR, else ./test-shots."""
+    path = Path(os.environ.get("KILN_SHOTS_DIR", "test-shots"))
+    path.mkdir(parents=True, exist_ok=True)
+    return path

@@ -183,18 +183,26 @@ class S3Store(ArtifactStore):
             super()._put_bytes(key, data)
             return
         with self._errors(key):
-            self._client.put_object(Bucket=self._bucket, Key=self._object_key(key), Body=data)
+            self._client.put_object(
+                Bucket=self._bucket, Key=self._object_key(key), Body=data, **_content_type(key)
+            )
 
     def _put_file(self, key: str, path: Path) -> None:
         config = self._transfer_config(path.stat().st_size)
+        extra = {"ContentType": _content_type(key)["ContentType"]}
         with self._errors(key):
-            self._client.upload_file(str(path), self._bucket, self._object_key(key), Config=config)
+            self._client.upload_file(
+                str(path), self._bucket, self._object_key(key), Config=config, ExtraArgs=extra
+            )
 
     def _put_stream(self, key: str, fileobj: BinaryIO, size_hint: int | None) -> int:
         reader = _CountingReader(fileobj)
         config = self._transfer_config(size_hint)
+        extra = {"ContentType": _content_type(key)["ContentType"]}
         with self._errors(key):
-            self._client.upload_fileobj(reader, self._bucket, self._object_key(key), Config=config)
+            self._client.upload_fileobj(
+                reader, self._bucket, self._object_key(key), Config=config, ExtraArgs=extra
+            )
         return reader.count
 
     def _get_bytes(self, key: str) -> bytes:
@@ -362,3 +370,24 @@ def _error_code(err: ClientError) -> str:
 
 def _status(err: ClientError) -> int:
     return int(err.response.get("ResponseMetadata", {}).get("HTTPStatusCode", 0))
+
+
+# What a browser opening a presigned link needs to see (the viewer bundle is HTML); a gzipped
+# file is served as such, not with Content-Encoding, so a download keeps its bytes.
+_CONTENT_TYPES = {
+    ".html": "text/html; charset=utf-8",
+    ".json": "application/json",
+    ".glb": "model/gltf-binary",
+    ".gz": "application/gzip",
+    ".png": "image/png",
+    ".jpg": "image/jpeg",
+    ".jpeg": "image/jpeg",
+    ".md": "text/markdown",
+}
+
+
+def _content_type(key: str) -> dict[str, str]:
+    """{"ContentType": ...} for an object key, by its last extension."""
+    name = key.rsplit("/", 1)[-1].lower()
+    suffix = name[name.rfind(".") :] if "." in name else ""
+    return {"ContentType": _CONTENT_TYPES.get(suffix, "application/octet-stream")}

@@ -523,3 +523,27 @@ def test_s3_other_client_errors_pass_through() -> None:
         with pytest.raises(ClientError, match="AccessDenied"):
             store.get_bytes("a")
         assert not store.exists("a")
+
+
+@pytest.mark.parametrize("through", ["bytes", "file", "stream"])
+def test_s3_objects_carry_the_content_type_a_browser_needs(
+    s3_store: S3Store, tmp_path: Path, through: str
+) -> None:
+    """A presigned link to the viewer bundle must open as a page, not download."""
+    page = b"<!doctype html><title>viewer</title>"
+    for key, expected in (
+        ("jobs/j/export/viewer/index.html", "text/html; charset=utf-8"),
+        ("jobs/j/export/scene.glb.gz", "application/gzip"),
+        ("jobs/j/report/timings.json", "application/json"),
+        ("jobs/j/field/params.npz", "application/octet-stream"),
+    ):
+        if through == "bytes":
+            s3_store.put_bytes(key, page)
+        elif through == "file":
+            path = tmp_path / "object"
+            path.write_bytes(page)
+            s3_store.put_file(key, path)
+        else:
+            s3_store.put_stream(key, io.BytesIO(page))
+        head = s3_store.client.head_object(Bucket=s3_store.bucket, Key=s3_store._object_key(key))
+        assert head["ContentType"] == expected, key

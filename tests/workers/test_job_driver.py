@@ -23,22 +23,25 @@ import ray.cloudpickle
 from PIL import Image
 
 from pipeline.cameras import Camera, look_at
-from pipeline.config import resolve
+from pipeline.config import apply_overrides, resolve
 from pipeline.dataset import load_dataset
 from pipeline.errors import TransientError
 from pipeline.gltf_export import decode_glb
 from pipeline.nerf_transforms import write_transforms
 from pipeline.rays import camera_rays
+from pipeline.reference_renderer import render_views
 from pipeline.scene_normalization import SceneTransform
 from pipeline.sdf_training import psnr
 from tests.gltf_validator import validate_or_skip
 from workers import stage_manifest
 from workers.directory_store import DirectoryStore
+from workers.headless_chromium import Chromium
 from workers.job_driver import run_job, upload_source
 from workers.stage_graph import METHODS
 from workers.stages import field
 from workers.stages.base import Stage
 from workers.stages.evaluate import ROWS as EVALUATION_ROWS
+from workers.viewer_driver import ViewerPage, serve_folder
 
 # Ray workers cannot import this test module: send its functions by value.
 ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
@@ -216,6 +219,25 @@ def test_the_exported_scene_validates_and_is_scored_on_the_heldout_view(job):
     assert job_file(store, "evaluate/images_view_00.png").is_file()
 
 
+def test_the_export_folder_opens_in_the_viewer(job, chromium_executable):
+    """The viewer written beside the scene draws the job's own bake, at a training camera,
+    as the reference renderer does."""
+    asset = decode_glb(job_file(job["store"], "export/scene.glb").read_bytes())
+    cameras = asset.extras["cameras"]
+    assert len(cameras) == job["result"].figures["field"]["train_views"]
+    camera = Camera.from_dict(cameras[0])
+    reference = next(render_views(asset, [camera]))
+    folder = job_file(job["store"], "export")
+    with (
+        serve_folder(folder) as url,
+        Chromium(camera.width, camera.height, chromium_executable) as b,
+    ):
+        viewer = ViewerPage(b, url)
+        viewer.set(camera=camera, aa="off")
+        drawn = viewer.render(1)
+    assert psnr(drawn.astype(np.float32) / 255.0, reference) >= 35.0
+
+
 def test_artifact_layout_and_checksums(job):
     store = job["store"]
     for relative in (
@@ -235,8 +257,10 @@ def test_artifact_layout_and_checksums(job):
         "appearance/codes.npz",
         "appearance/params.npz",
         "appearance/fit.json",
+        "appearance/cameras.json",
         "export/scene.glb",
         "export/scene.glb.gz",
+        "export/viewer/index.html",
         "report/metrics.json",
         "report/timings.json",
         "report/log.txt",
@@ -327,12 +351,45 @@ def test_a_corrupted_output_reruns_its_stage_only(job):
     assert "input/images/view_03.png does not match its checksum" in log
 
 
-def test_bog_reuses_ingest_and_poses_and_lists_its_field_as_not_built(job):
-    config = job["config"].model_copy(update={"method": "bog"})
+# BOG's two field stages, small enough for a test: each pixel is 16 sub-rays in training.
+BOG_SETTINGS = {
+    "method": "bog",
+    "proposal": {"steps": 120, "batch_rays": 256, "checkpoint_every": 60, "log_every": 60},
+    "opacity_field": {
+        "steps": 60,
+        "batch_rays": 32,
+        "checkpoint_every": 30,
+        "log_every": 30,
+        "eval_subrays": 1,
+    },
+}
+
+
+def test_bog_trains_its_proposal_and_field_and_stops_at_the_stages_not_built(job):
+    """Ingest and poses are reused; the proposal stage and the opacity grid run; the job ends
+    `incomplete`, naming the stages not built and running nothing that needs them."""
+    config = apply_overrides(job["config"], BOG_SETTINGS)
     result = run_job(job["store"].url, JOB, config)
-    assert result.status == "incomplete"
-    assert statuses(result)["poses"] == "cached"
-    assert statuses(result)["proposal"] == statuses(result)["field"] == "not built"
+    assert result.status == "incomplete" and result.error is None
+    status = statuses(result)
+    assert status["ingest"] == status["poses"] == "cached"
+    assert status["proposal"] == status["field"] == "ran"
+    assert result.not_built == ("grid", "mesh", "appearance")
+    assert status["simplify"] == status["export"] == status["evaluate"] == "blocked"
+    field_figures = result.figures["field"]
+    assert field_figures["steps"] == 60 and "not built yet" in field_figures["note"]
+    assert 0.0 <= field_figures["undecided_weight_share"] <= 1.0
+    # Both beat a constant grey image on the held-out view.
+    dataset = load_dataset(job["dataset"], config.data)
+    grey = np.mean(
+        [psnr(np.full_like(dataset.images[i], 0.5), dataset.images[i]) for i in dataset.test]
+    )
+    assert result.figures["proposal"]["heldout_psnr"] > grey + 3.0
+    assert field_figures["heldout_psnr"] > grey + 3.0
+    for key in ("proposal/params.npz", "field/params.npz", "field/heldout/images_view_00.png"):
+        assert job_file(job["store"], key).is_file(), key
+    timings = {row["stage"]: row for row in result.timings["stages"]}
+    assert timings["field"]["wall_s"] > 0 and timings["proposal"]["wall_s"] > 0
 
 
 def write_photos(folder: Path, count: int) -> Path:

@@ -9,6 +9,8 @@ per-vertex spherical Gaussians with 8-bit quantisation in the loop
                          [V, 3], clear [3]; bool near [F]: what the export stage encodes
   appearance/params.npz  the fitted logits (float32), for the unquantised evaluation row
   appearance/fit.json    the loss / PSNR history
+  appearance/cameras.json  the training cameras (normalised scene coordinates, by photo name):
+                         the viewer's "jump to a training camera" list
 Figures: vertices, faces, near_share, pixels, steps, train_psnr, pixels_per_s, fit_s.
 """
 
@@ -82,6 +84,11 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
     store.put_arrays(job_key(job_id, f"{FOLDER}/params.npz"), **result.params)
     history = [vars(h) for h in result.history]
     store.put_json(job_key(job_id, f"{FOLDER}/fit.json"), {"history": history})
+    names = [dataset.names[i] for i in dataset.train]
+    store.put_json(
+        job_key(job_id, f"{FOLDER}/cameras.json"),
+        {"cameras": [c.to_dict(n) for c, n in zip(cameras, names, strict=True)]},
+    )
     last = result.history[-1]
     return {
         "vertices": int(len(vertices)),
