@@ -32,6 +32,8 @@ class Settings(BaseSettings):
     max_images: int = Field(2000, ge=3)
     max_zip_ratio: float = Field(200.0, gt=1, description="uncompressed / compressed, per entry")
     heartbeat_timeout_s: float = Field(120.0, gt=0, description="a silent driver is requeued")
+    viewer_secret: str | None = Field(None, description="signs viewer links (viewer_links.py)")
+    viewer_link_ttl_s: float = Field(7 * 24 * 3600.0, gt=0, description="a viewer link's life")
 
     @model_validator(mode="after")
     def _no_embedded_defaults_in_production(self) -> Settings:

@@ -230,6 +230,51 @@ class Page:
             Path(path).write_bytes(png)
         return png
 
+    def drag(
+        self,
+        start: tuple[float, float],
+        end: tuple[float, float],
+        steps: int = 8,
+        button: str = "left",
+    ) -> None:
+        """A mouse drag from `start` to `end` (CSS pixels) in `steps` moves, as a user does."""
+        buttons = {"left": 1, "right": 2, "middle": 4}[button]
+        self.send("Input.dispatchMouseEvent", type="mouseMoved", x=start[0], y=start[1])
+        self.send(
+            "Input.dispatchMouseEvent",
+            type="mousePressed",
+            x=start[0],
+            y=start[1],
+            button=button,
+            buttons=buttons,
+            clickCount=1,
+        )
+        for k in range(1, steps + 1):
+            x = start[0] + (end[0] - start[0]) * k / steps
+            y = start[1] + (end[1] - start[1]) * k / steps
+            self.send(
+                "Input.dispatchMouseEvent",
+                type="mouseMoved",
+                x=x,
+                y=y,
+                button=button,
+                buttons=buttons,
+            )
+        self.send(
+            "Input.dispatchMouseEvent",
+            type="mouseReleased",
+            x=end[0],
+            y=end[1],
+            button=button,
+            buttons=0,
+            clickCount=1,
+        )
+
+    def press(self, key: str) -> None:
+        """One key typed (a printable character such as "]" or "3")."""
+        self.send("Input.dispatchKeyEvent", type="keyDown", key=key, text=key)
+        self.send("Input.dispatchKeyEvent", type="keyUp", key=key)
+
     def set_viewport(self, width: int, height: int) -> None:
         self.send(
             "Emulation.setDeviceMetricsOverride",

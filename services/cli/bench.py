@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 import json
 from collections.abc import Callable
+from pathlib import Path
 
 from rich.table import Table
 
+from pipeline.errors import InputError
 from services.cli.console import out_console
 from services.cli.options import add_config_options, config_from_args
 
@@ -42,6 +44,15 @@ def _raster(args: argparse.Namespace) -> dict:
     return benchmark_raster(views=args.views)
 
 
+def _viewer(args: argparse.Namespace) -> dict:
+    from workers.viewer_benchmark import benchmark_viewer
+
+    width, _, height = args.size.partition("x")
+    if not (width.isdigit() and height.isdigit()):
+        raise InputError(f"--size must be WIDTHxHEIGHT, e.g. 1280x720, not {args.size!r}")
+    return benchmark_viewer(scenes=args.scene, size=(int(width), int(height)), frames=args.frames)
+
+
 # The workers/ modules load only when their benchmark runs: some import JAX.
 BENCHES: dict[str, Callable[[argparse.Namespace], dict]] = {
     "field": _field,
@@ -49,6 +60,7 @@ BENCHES: dict[str, Callable[[argparse.Namespace], dict]] = {
     "fusion": _fusion,
     "simplify": _simplify,
     "raster": _raster,
+    "viewer": _viewer,
 }
 
 DESCRIPTION = """\
@@ -66,6 +78,9 @@ Run a benchmark and print its rows and ratios (one JSON object with --json).
           seconds, peak RSS, mean and Hausdorff distance to the input, watertightness.
   raster  rays/s of the rasteriser (Embree, one ray per pixel centre) on a 1M-face mesh at
           640x480 on 1 and 2 Ray workers, against bare embreex calls on one thread.
+  viewer  milliseconds per frame of the web viewer in headless Chromium (SwiftShader without
+          a GPU) at --size: SG shader without and with TAA against the same mesh drawn with
+          its vertex colour only; the sample as a 530k-face BakedSDF asset and any --scene.
 """
 
 
@@ -99,6 +114,15 @@ def add_parser(subparsers) -> None:
         "--ratio", type=float, default=0.1, help="simplify: fraction of faces to keep"
     )
     parser.add_argument("--views", type=int, default=48, help="raster: 640x480 views")
+    parser.add_argument(
+        "--scene",
+        type=Path,
+        action="append",
+        metavar="GLB",
+        help="viewer: also an exported scene.glb or scene.glb.gz (repeatable)",
+    )
+    parser.add_argument("--size", default="1280x720", help="viewer: canvas size (1280x720)")
+    parser.add_argument("--frames", type=int, default=60, help="viewer: frames per case (60)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     add_config_options(parser, default_preset="preview")
     parser.set_defaults(run=run)

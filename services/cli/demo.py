@@ -4,7 +4,8 @@ Renders the sample scene, starts the REST API on 127.0.0.1 (the embedded default
 a directory store under `--out`, a local Ray for the job's driver process), and is its own
 client: it creates an API key and a job, uploads the photos, commits, follows the job stage by
 stage, then prints the time table, the held-out quality table, where the scene is (file and
-URL) and how the recovered cameras compare with the true ones. A second run with the same
+URL), a signed web-viewer link (for `kiln serve` on the same data folder) and how the recovered
+cameras compare with the true ones. A second run with the same
 preset and settings finds its job (by idempotency key) and prints it again without re-running.
 """
 
@@ -89,6 +90,9 @@ def run(args: argparse.Namespace) -> int:
             job = _follow(client, job)
         timings = _get_json(client, job, "report/timings.json")
         metrics = _get_json(client, job, "report/metrics.json")
+        viewer = None
+        if job["state"] == "succeeded":
+            viewer = client.call("GET", f"/v1/jobs/{job['id']}/viewer").json()["url"]
     job_dir = settings.data_dir.resolve() / "store" / "jobs" / job["id"]
     if timings:
         out_console.print(time_table(timings))
@@ -103,8 +107,13 @@ def run(args: argparse.Namespace) -> int:
         out_console.print(f"scene: {scene}")
         out_console.print(
             f"  over REST: KILN_DATA_DIR={settings.data_dir} kiln serve, then GET "
-            f"/v1/jobs/{job['id']}/artifacts/export/scene.glb.gz (the web viewer is not built "
-            "yet)"
+            f"/v1/jobs/{job['id']}/artifacts/export/scene.glb.gz"
+        )
+    if viewer:
+        out_console.print(
+            f"viewer: http://127.0.0.1:8000{viewer}\n"
+            f"  (serve it first: KILN_DATA_DIR={settings.data_dir} kiln serve --port 8000; "
+            "the link works without an API key for 7 days)"
         )
     if (job_dir / "poses" / "sparse").is_dir():
         errors = compare_to_reference(

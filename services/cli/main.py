@@ -21,20 +21,22 @@ from services.cli import (
     reconstruct,
     sample,
     serve,
+    view,
 )
 from services.cli.console import error
 
-COMMANDS = (sample, poses, reconstruct, demo, config_cmd, bench, serve, keys, client)
+COMMANDS = (sample, poses, reconstruct, demo, view, config_cmd, bench, serve, keys, client)
 
 DESCRIPTION = """\
 Kiln turns a set of photos into a real-time renderable 3D scene (BakedSDF or Binary Opacity
 Grids): camera poses with COLMAP, a neural field in JAX, a baked mesh with a spherical-Gaussian
-appearance model, exported as glTF.
+appearance model, exported as glTF with a web viewer.
 
 `kiln reconstruct` runs a whole BakedSDF job on this machine (every stage as Ray tasks, a
 per-stage time table, held-out quality, scene.glb.gz); `kiln demo` does it on the bundled
-sample. `kiln serve` runs the REST API (jobs under /v1, OpenAPI at /docs) with `kiln keys
-create` for its API keys. `kiln bench` measures each stage against a named peer.
+sample; `kiln view` opens a scene in the web viewer. `kiln serve` runs the REST API (jobs under
+/v1, OpenAPI at /docs) with `kiln keys create` for its API keys. `kiln bench` measures each
+stage against a named peer.
 """
 
 

@@ -198,7 +198,7 @@ def print_result(result, job_dir: Path) -> None:
         out_console.print(quality_table(loaded))
     scene = job_dir / "export" / "scene.glb.gz"
     if scene.is_file():
-        out_console.print(f"scene: {scene} (glTF 2.0; the web viewer is not built yet)")
+        out_console.print(f"scene: {scene} (glTF 2.0); to look at it: kiln view {job_dir}")
     if result.not_built:
         out_console.print(f"not built yet, so not run: {', '.join(result.not_built)}")
     if result.not_produced:

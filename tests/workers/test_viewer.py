@@ -7,6 +7,8 @@ comparison go to the shots folder (tests/conftest.py).
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from PIL import Image
@@ -159,3 +161,30 @@ def test_the_interactive_page_renders_and_reports_frame_time(scene, chromium_exe
         )
         page.screenshot(shots_dir / "viewer_interactive.png")
     assert "TAA" in hud and "faces" in hud and "orbit_001" in hud
+
+
+def test_mouse_and_keys_move_the_camera_and_switch_modes(scene, chromium_executable):
+    _, _, folder = scene
+    with serve_folder(folder) as url, Chromium(640, 480, chromium_executable) as browser:
+        page = browser.open(f"{url}/viewer/index.html?camera=0")
+        page.evaluate("kiln.ready.then(() => true)")
+        pose = "JSON.stringify(kiln.controls.c2w())"
+        start = page.evaluate(pose)
+        page.drag((320, 240), (420, 260))
+        page.wait_for(f"{pose} !== {json.dumps(start)}")
+        assert page.evaluate("kiln.controls.fixed === null")  # the user took over
+        page.press("]")
+        assert page.evaluate("kiln.cameraIndex") == 1
+        assert page.evaluate("kiln.controls.c2w() === kiln.scene.cameras[1].c2w")
+        page.press("3")
+        assert page.evaluate("kiln.options.mode") == "specular"
+        page.press("t")
+        assert page.evaluate("kiln.options.aa") == "off"
+        before = page.evaluate(pose)
+        page.press("f")  # fly: turning keeps the eye where it is
+        assert page.evaluate("kiln.controls.fly") is True
+        page.drag((320, 240), (300, 240))
+        page.wait_for(f"{pose} !== {json.dumps(before)}")
+        eye_before = np.array(json.loads(before))[:, 3]
+        eye_after = np.array(json.loads(page.evaluate(pose)))[:, 3]
+        np.testing.assert_allclose(eye_after, eye_before, atol=1e-6)
