@@ -270,6 +270,24 @@ class Page:
             clickCount=1,
         )
 
+    def pinch(
+        self, centre: tuple[float, float], start_gap: float, end_gap: float, steps: int = 8
+    ) -> None:
+        """Two fingers on a touch screen moving apart (or together) about `centre`."""
+        self.send("Emulation.setTouchEmulationEnabled", enabled=True, maxTouchPoints=2)
+
+        def points(gap: float) -> list[dict]:
+            return [
+                {"x": centre[0] - gap / 2, "y": centre[1], "id": 0},
+                {"x": centre[0] + gap / 2, "y": centre[1], "id": 1},
+            ]
+
+        self.send("Input.dispatchTouchEvent", type="touchStart", touchPoints=points(start_gap))
+        for k in range(1, steps + 1):
+            gap = start_gap + (end_gap - start_gap) * k / steps
+            self.send("Input.dispatchTouchEvent", type="touchMove", touchPoints=points(gap))
+        self.send("Input.dispatchTouchEvent", type="touchEnd", touchPoints=[])
+
     def press(self, key: str) -> None:
         """One key typed (a printable character such as "]" or "3")."""
         self.send("Input.dispatchKeyEvent", type="keyDown", key=key, text=key)

@@ -188,3 +188,14 @@ def test_mouse_and_keys_move_the_camera_and_switch_modes(scene, chromium_executa
         eye_before = np.array(json.loads(before))[:, 3]
         eye_after = np.array(json.loads(page.evaluate(pose)))[:, 3]
         np.testing.assert_allclose(eye_after, eye_before, atol=1e-6)
+
+
+def test_a_pinch_zooms_in(scene, chromium_executable):
+    _, _, folder = scene
+    with serve_folder(folder) as url, Chromium(640, 480, chromium_executable) as browser:
+        page = browser.open(f"{url}/viewer/index.html?camera=0")
+        page.evaluate("kiln.ready.then(() => true)")
+        before = page.evaluate("kiln.controls.distance")
+        page.pinch((320, 240), 100, 300)
+        after = page.wait_for(f"kiln.controls.distance < {before} && kiln.controls.distance")
+    assert after < 0.6 * before
