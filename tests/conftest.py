@@ -6,10 +6,12 @@ dataset is a broken set-up, not a reason to skip.
 """
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import NoReturn
 
 import pytest
+from moto.server import ThreadedMotoServer
 
 
 def _in_ci() -> bool:
@@ -51,3 +53,45 @@ def shots_dir() -> Path:
     path = Path(os.environ.get("KILN_SHOTS_DIR", "test-shots"))
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+# S3 for tests: moto's server on 127.0.0.1, in an environment where boto3 and urllib talk to
+# nothing else. A module that builds its own boto3 clients marks itself
+# `pytestmark = pytest.mark.usefixtures("aws_env")`.
+@pytest.fixture(scope="module")
+def aws_env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """Dummy credentials, no profiles, no proxies: boto3 and urllib talk only to 127.0.0.1."""
+    nowhere = tmp_path_factory.mktemp("aws") / "absent"
+    with pytest.MonkeyPatch.context() as env:
+        env.setenv("AWS_ACCESS_KEY_ID", "testing")
+        env.setenv("AWS_SECRET_ACCESS_KEY", "testing")
+        env.setenv("AWS_DEFAULT_REGION", "us-east-1")
+        env.setenv("AWS_CONFIG_FILE", str(nowhere))
+        env.setenv("AWS_SHARED_CREDENTIALS_FILE", str(nowhere))
+        env.setenv("AWS_EC2_METADATA_DISABLED", "true")
+        env.setenv("NO_PROXY", "127.0.0.1,localhost")
+        for name in (
+            "AWS_SESSION_TOKEN",
+            "AWS_PROFILE",
+            "AWS_ENDPOINT_URL",
+            "AWS_ENDPOINT_URL_S3",
+            "KILN_S3_ENDPOINT_URL",
+            "HTTP_PROXY",
+            "HTTPS_PROXY",
+            "ALL_PROXY",
+            "http_proxy",
+            "https_proxy",
+            "all_proxy",
+        ):
+            env.delenv(name, raising=False)
+        yield
+
+
+@pytest.fixture(scope="module")
+def moto_endpoint(aws_env) -> Iterator[str]:
+    """URL of a moto S3 server on 127.0.0.1 at a port the OS picked (in `aws_env`)."""
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    yield f"http://{host}:{port}"
+    server.stop()

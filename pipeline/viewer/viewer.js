@@ -1,5 +1,6 @@
 // Kiln viewer: the page. Loads the scene, uploads its buffers, draws it each frame (no AA, or
-// TAA, see taa.js), shows a frame-time readout, and takes its settings from the URL:
+// TAA, see taa.js), shows a frame-time readout, and takes its settings from the URL's query
+// or #fragment:
 //   ?scene=URL        the .glb or .glb.gz (default ../scene.glb.gz, beside export/viewer/)
 //   &camera=K|NAME|{json}   start at training camera K or NAME, or at a camera given as JSON
 //                     {fx, fy, cx, cy, width, height, c2w: 3 rows of 4} (OpenCV, scene units)
@@ -36,8 +37,11 @@
     return { handle: program, uniforms };
   }
 
-  function parseOptions(search) {
+  // Settings from the query and the fragment (the fragment wins): a presigned object-storage
+  // link cannot take query parameters it was not signed with, but a #fragment is never sent.
+  function parseOptions(search, hash) {
     const params = new URLSearchParams(search);
+    for (const [key, value] of new URLSearchParams((hash || "").replace(/^#/, ""))) params.set(key, value);
     return {
       scene: params.get("scene") || "../scene.glb.gz",
       camera: params.get("camera"),

@@ -5,9 +5,12 @@ from __future__ import annotations
 
 import base64
 import socket
+import tempfile
 import threading
 import time
 import urllib.parse
+import uuid
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -19,13 +22,16 @@ from pipeline.gltf_export import encode_glb, gzip_bytes
 from pipeline.sample_asset import sample_asset
 from pipeline.viewer_bundle import viewer_html
 from services.api.app import create_app
+from services.api.routes.viewer import storage_link
 from services.job_database import JobRepository, create_schema, make_engine
 from services.viewer_links import LinkRefused, load_secret, sign, verify
 from workers.artifact_store import open_store
 from workers.headless_chromium import Chromium
+from workers.s3_store import S3Store
 from workers.stage_manifest import job_key
 
 SECRET = b"test-secret"
+pytestmark = pytest.mark.usefixtures("aws_env")
 
 
 def test_a_token_opens_its_job_until_it_expires():
@@ -97,6 +103,7 @@ def test_a_link_opens_the_page_and_the_scene_without_a_key(service, scene_bytes)
     link = client.get(f"/v1/jobs/{job}/viewer", headers=auth(owner))
     assert link.status_code == 200, link.text
     assert link.json()["url"].startswith(f"/viewer/{job}?token=")
+    assert link.json()["storage_url"] is None  # the directory store presigns nothing
     redirect = client.get(link.json()["url"], follow_redirects=False)
     assert redirect.status_code == 307
     target = urllib.parse.urlsplit(redirect.headers["location"])
@@ -153,3 +160,23 @@ def test_a_browser_follows_the_link_to_the_drawn_scene(tmp_path, scene_bytes, ch
     assert faces == 33320
     pixels = np.frombuffer(base64.b64decode(drawn["data"]), np.uint8)
     assert pixels.reshape(drawn["height"], drawn["width"], 3).std() > 10  # a picture, not a blank
+
+
+def test_an_object_storage_link_opens_the_scene_from_s3(
+    moto_endpoint, scene_bytes, chromium_executable
+):
+    """S3 backend: the presigned page finds the presigned scene in its #fragment."""
+    store = S3Store(
+        f"kiln-viewer-{uuid.uuid4().hex[:8]}",
+        "kiln",
+        endpoint_url=moto_endpoint,
+        create_bucket=True,
+    )
+    store.put_bytes(job_key("j1", "export/scene.glb.gz"), scene_bytes)
+    store.put_bytes(job_key("j1", "export/viewer/index.html"), viewer_html().encode())
+    link = storage_link(store, "j1", 600)
+    assert link.startswith(moto_endpoint) and "#scene=" in link
+    with Chromium(320, 240, chromium_executable) as browser:
+        page = browser.open(link)
+        assert page.evaluate("kiln.ready.then(() => kiln.faces)") == 33320
+    assert storage_link(open_store((Path(tempfile.mkdtemp()) / "s").as_uri()), "j1", 600) is None

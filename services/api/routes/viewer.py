@@ -2,7 +2,8 @@
 viewer bundle (`export/viewer/index.html`) and its scene, streamed from the artifact store with
 either backend.
 
-  GET /v1/jobs/{job}/viewer          (API key) -> {"url": "/viewer/{job}?token=...", ...}
+  GET /v1/jobs/{job}/viewer          (API key) -> {"url": "/viewer/{job}?token=...",
+                                     "storage_url": presigned page#scene=... (S3) or null}
   GET /viewer/{job}?token=T          -> 307 to the page, with the scene's URL filled in
   GET /viewer/{job}/index.html?token=T&scene=...
   GET /viewer/{job}/scene.glb.gz?token=T
@@ -20,6 +21,7 @@ from fastapi.responses import HTMLResponse, RedirectResponse, StreamingResponse
 from pipeline.errors import ArtifactNotFound
 from services.api.deps import OwnedJob, SettingsDep, StoreDep
 from services.viewer_links import LinkRefused, load_secret, sign, verify
+from workers.artifact_store import ArtifactStore
 from workers.stage_manifest import job_key
 
 router = APIRouter(tags=["viewer"])
@@ -27,12 +29,14 @@ JobId = Annotated[str, Path(max_length=64)]
 Token = Annotated[str | None, Query(description="from GET /v1/jobs/{job}/viewer")]
 SCENE = "export/scene.glb.gz"
 PAGE = "export/viewer/index.html"
+MAX_S = 7 * 24 * 3600  # the longest a presigned URL may live
 
 
 @router.get("/v1/jobs/{job_id}/viewer")
-def viewer_link(job: OwnedJob, settings: SettingsDep) -> dict:
+def viewer_link(job: OwnedJob, settings: SettingsDep, store: StoreDep) -> dict:
     """A link that opens the finished scene in the web viewer, no API key needed, until it
-    expires."""
+    expires; with the S3 backend also one straight into object storage (`storage_url`, as
+    long, up to the 7 days a presigned URL may live)."""
     if job.state != "succeeded":
         raise HTTPException(409, f"job {job.id} is {job.state}: the viewer opens once it succeeds")
     secret = load_secret(settings.viewer_secret, settings.data_dir)
@@ -40,7 +44,19 @@ def viewer_link(job: OwnedJob, settings: SettingsDep) -> dict:
     return {
         "url": f"/viewer/{job.id}?token={token}",
         "expires_at": dt.datetime.fromtimestamp(expiry, dt.UTC).isoformat(),
+        "storage_url": storage_link(store, job.id, min(int(settings.viewer_link_ttl_s), MAX_S)),
     }
+
+
+def storage_link(store: ArtifactStore, job_id: str, expires_s: int) -> str | None:
+    """The viewer straight from object storage, where the backend presigns (S3): the page's
+    presigned URL with the scene's in its #fragment (a presigned URL takes no extra query
+    parameters); None for the directory store."""
+    page = store.presigned_url(job_key(job_id, PAGE), expires_s)
+    scene = store.presigned_url(job_key(job_id, SCENE), expires_s)
+    if page is None or scene is None:
+        return None
+    return f"{page}#{urllib.parse.urlencode({'scene': scene})}"
 
 
 @router.get("/viewer/{job_id}", include_in_schema=False)
