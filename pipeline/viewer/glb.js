@@ -17,10 +17,7 @@
     } catch (error) {
       throw new Error(`could not fetch ${url}: ${error.message}`);
     }
-    if (!response.ok) {
-      const text = (await response.text()).slice(0, 300);
-      throw new Error(`could not fetch ${url}: HTTP ${response.status} ${text}`);
-    }
+    if (!response.ok) throw new Error(`could not fetch ${url}: HTTP ${response.status}${await reason(response)}`);
     const total = Number(response.headers.get("Content-Length")) || 0;
     const reader = response.body.getReader();
     const chunks = [];
@@ -39,6 +36,25 @@
       offset += chunk.length;
     }
     return bytes;
+  }
+
+  // What an error response says, where it says it plainly (the API's JSON `detail`, short
+  // plain text); an HTML error page is left out.
+  async function reason(response) {
+    const type = response.headers.get("Content-Type") || "";
+    try {
+      if (type.includes("json")) {
+        const body = await response.json();
+        return body.detail ? `: ${typeof body.detail === "string" ? body.detail : JSON.stringify(body.detail)}` : "";
+      }
+      if (type.startsWith("text/plain")) {
+        const text = (await response.text()).trim();
+        return text && text.length <= 300 ? `: ${text}` : "";
+      }
+    } catch (error) {
+      return "";
+    }
+    return "";
   }
 
   async function gunzip(bytes) {

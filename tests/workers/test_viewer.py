@@ -139,15 +139,36 @@ def test_viewer_jumps_to_a_training_camera_by_name(scene, viewer):
     assert names == [f"orbit_{k:03d}" for k in range(4)]
 
 
-def test_a_missing_scene_is_an_error_on_the_page(scene, chromium_executable, shots_dir):
+def plain_gltf() -> bytes:
+    """A valid GLB that Kiln did not write (no asset.extras.kiln)."""
+    document = json.dumps({"asset": {"version": "2.0"}, "scenes": [{"nodes": []}]}).encode()
+    document += b" " * (-len(document) % 4)
+    chunk = len(document).to_bytes(4, "little") + b"JSON" + document
+    return b"glTF" + (2).to_bytes(4, "little") + (12 + len(chunk)).to_bytes(4, "little") + chunk
+
+
+@pytest.mark.parametrize(
+    "name, payload, message",
+    [
+        ("nothing.glb.gz", None, "HTTP 404"),
+        ("garbage.glb", b"this is not a scene" * 10, "not a GLB"),
+        ("plain.glb", "plain", "was not written by Kiln"),
+    ],
+)
+def test_a_scene_it_cannot_draw_is_an_error_on_the_page(
+    scene, chromium_executable, shots_dir, name, payload, message
+):
     _, _, folder = scene
+    if payload is not None:
+        (folder / name).write_bytes(plain_gltf() if payload == "plain" else payload)
     with serve_folder(folder) as url, Chromium(WIDTH, HEIGHT, chromium_executable) as browser:
-        page = browser.open(f"{url}/viewer/index.html?scene=nothing.glb.gz&loop=0")
-        with pytest.raises(BrowserError, match="HTTP 404"):
+        page = browser.open(f"{url}/viewer/index.html?scene=../{name}&loop=0")
+        with pytest.raises(BrowserError, match=message):
             page.evaluate("kiln.ready")
         text = page.evaluate("document.getElementById('message').textContent")
-        page.screenshot(shots_dir / "viewer_missing_scene.png")
-    assert "Could not show the scene" in text and "404" in text
+        page.screenshot(shots_dir / f"viewer_error_{name.split('.')[0]}.png")
+    assert text.startswith("Could not show the scene") and message in text
+    assert "<" not in text  # no error page's HTML in the message
 
 
 def test_the_interactive_page_renders_and_reports_frame_time(scene, chromium_executable, shots_dir):
