@@ -19,6 +19,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -42,8 +43,19 @@ class _Running:
 
 
 class Dispatcher:
-    def __init__(self, repository: JobRepository, settings: Settings, worker_id: str = ""):
+    """`on_claimed(job)` is called when a driver takes a job, `on_finished(job_id)` when its
+    driver has ended and the job's state is recorded (the metrics' hooks)."""
+
+    def __init__(
+        self,
+        repository: JobRepository,
+        settings: Settings,
+        worker_id: str = "",
+        on_claimed: Callable[[JobRecord], None] | None = None,
+        on_finished: Callable[[str], None] | None = None,
+    ):
         self.repository, self.settings = repository, settings
+        self.on_claimed, self.on_finished = on_claimed, on_finished
         self.worker_id = worker_id or f"{os.uname().nodename}-{os.getpid()}"
         self.running: dict[str, _Running] = {}
         self._stop = threading.Event()
@@ -104,6 +116,8 @@ class Dispatcher:
             if job is None:
                 break
             self._launch(job)
+            if self.on_claimed:
+                self.on_claimed(job)
 
     def _launch(self, job: JobRecord) -> None:
         config = resolve(job.preset, method=job.method, assignments=list(job.overrides))
@@ -171,6 +185,8 @@ class Dispatcher:
                 run.job_id, "failed", error=result["error"], error_stage=result["failed_stage"]
             )
         log.info("job %s: driver ended", run.job_id)
+        if self.on_finished:
+            self.on_finished(run.job_id)
 
     def wait_idle(self, timeout_s: float) -> bool:
         """Whether every running job ended within `timeout_s` (tests, shutdown)."""

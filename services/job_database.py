@@ -1,7 +1,7 @@
 """The job database: an engine factory and `JobRepository`, the only code that touches its tables.
 
 SQLite (WAL) is the embedded default; PostgreSQL (`postgresql+psycopg://...`) the deployment one.
-`create_schema` makes the tables (`services.job_models`); migrations (alembic) come later.
+`create_schema` applies the alembic migrations (`services/migrations/`) up to the newest.
 
 Terms: a *key* is an API key, a *job* one reconstruction owned by a key, a *file* one upload of a
 job (see `services.job_models`). Every repository method is its own transaction and returns
@@ -29,7 +29,7 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Engine, create_engine, delete, event, func, select, update
+from sqlalchemy import Engine, create_engine, delete, event, func, inspect, select, text, update
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
@@ -40,15 +40,19 @@ from services.job_models import (
     STATES,
     TERMINAL_STATES,
     ApiKey,
-    Base,
     FileRecord,
     Job,
     JobFile,
     JobRecord,
     KeyRecord,
+    UploadChunk,
+    UploadRecord,
+    UploadSession,
 )
 
 SQLITE_BUSY_TIMEOUT_MS = 30_000
+MIGRATIONS = Path(__file__).resolve().parent / "migrations"
+MIGRATION_LOCK = 0x6B696C6E  # "kiln": the advisory lock id held while migrating
 TOKEN_PREFIX = "kiln_"
 DISPLAY_PREFIX_CHARS = 8
 
@@ -59,6 +63,14 @@ class JobNotFound(KilnError, LookupError):
     def __init__(self, job_id: str):
         super().__init__(f"no job {job_id!r}")
         self.job_id = job_id
+
+
+class UploadNotFound(KilnError, LookupError):
+    """No chunked upload in progress has this id (completed, abandoned or never opened)."""
+
+    def __init__(self, upload_id: str):
+        super().__init__(f"no upload {upload_id!r} in progress (completed or abandoned?)")
+        self.upload_id = upload_id
 
 
 class JobStateError(InputError):
@@ -92,8 +104,25 @@ def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
 
 
 def create_schema(engine: Engine) -> None:
-    """Create the job database's tables where missing (no migrations yet)."""
-    Base.metadata.create_all(engine)
+    """Bring the job database to the newest migration (`services/migrations/`, alembic).
+
+    A database made before there were migrations (its tables, no `alembic_version`) is first
+    marked as at migration 0001, which is what it holds. On PostgreSQL an advisory lock keeps
+    two replicas starting at once from migrating together.
+    """
+    from alembic import command  # loaded only here: the repository itself does not need it
+    from alembic.config import Config
+
+    config = Config()
+    config.set_main_option("script_location", str(MIGRATIONS))
+    with engine.begin() as connection:
+        if connection.dialect.name == "postgresql":
+            connection.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": MIGRATION_LOCK})
+        config.attributes["connection"] = connection
+        tables = inspect(connection).get_table_names()
+        if "jobs" in tables and "alembic_version" not in tables:
+            command.stamp(config, "0001")
+        command.upgrade(config, "head")
 
 
 def hash_token(token: str) -> str:
@@ -254,36 +283,145 @@ class JobRepository:
 
         Raises `JobNotFound`, or `JobStateError` unless the job is 'uploading'.
         """
-        now = self._clock()
         with self._begin() as session:
-            # Touching the job row first takes its lock (the write lock on SQLite), which
-            # orders concurrent uploads to one job and refuses jobs no longer uploading.
-            if not self._move(session, job_id, ("uploading",), updated_at=now):
-                self._raise_not_uploading(session, job_id, "files can be added")
-            row = session.scalar(
-                select(JobFile).where(JobFile.job_id == job_id, JobFile.name == name)
+            return self._add_file(session, job_id, name, size, sha256, self._clock())
+
+    def _add_file(
+        self, session: Session, job_id: str, name: str, size: int, sha256: str, now: datetime
+    ) -> FileRecord:
+        self._lock_uploading(session, job_id, now, "files can be added")
+        row = session.scalar(select(JobFile).where(JobFile.job_id == job_id, JobFile.name == name))
+        added_bytes, added_files = size - (row.size if row else 0), 0 if row else 1
+        if row is None:
+            row = JobFile(job_id=job_id, name=name)
+            session.add(row)
+        row.size, row.sha256, row.uploaded_at = size, sha256, now
+        session.execute(
+            update(Job)
+            .where(Job.id == job_id)
+            .values(
+                upload_bytes=Job.upload_bytes + added_bytes,
+                upload_files=Job.upload_files + added_files,
             )
-            added_bytes, added_files = size - (row.size if row else 0), 0 if row else 1
-            if row is None:
-                row = JobFile(job_id=job_id, name=name)
-                session.add(row)
-            row.size, row.sha256, row.uploaded_at = size, sha256, now
-            session.execute(
-                update(Job)
-                .where(Job.id == job_id)
-                .values(
-                    upload_bytes=Job.upload_bytes + added_bytes,
-                    upload_files=Job.upload_files + added_files,
-                )
-            )
-            session.flush()
-            return _record(FileRecord, row)
+        )
+        session.flush()
+        return _record(FileRecord, row)
+
+    def _lock_uploading(self, session: Session, job_id: str, now: datetime, action: str) -> None:
+        # Touching the job row first takes its lock (the write lock on SQLite), which orders
+        # concurrent uploads to one job and refuses jobs no longer uploading.
+        if not self._move(session, job_id, ("uploading",), updated_at=now):
+            self._raise_not_uploading(session, job_id, action)
 
     def files(self, job_id: str) -> list[FileRecord]:
         """The job's files, by name."""
         query = select(JobFile).where(JobFile.job_id == job_id).order_by(JobFile.name)
         with self._begin() as session:
             return [_record(FileRecord, row) for row in session.scalars(query)]
+
+    # Chunked uploads
+
+    def open_upload(
+        self, job_id: str, name: str, size: int, sha256: str, chunk_size: int
+    ) -> tuple[UploadRecord, str | None]:
+        """The job's upload of `name` with this size and sha256: the one in progress (resumed,
+        its own chunk size kept) or a new one. Returns it and the id of an upload of the same
+        name with other content that it replaced (its chunks are the caller's to delete).
+
+        Raises `JobNotFound`, or `JobStateError` unless the job is 'uploading'.
+        """
+        now = self._clock()
+        with self._begin() as session:
+            self._lock_uploading(session, job_id, now, "uploads can start")
+            row = session.scalar(
+                select(UploadSession).where(
+                    UploadSession.job_id == job_id, UploadSession.name == name
+                )
+            )
+            replaced = None
+            if row is not None and (row.size, row.sha256) == (size, sha256):
+                return self._upload_record(session, row), None
+            if row is not None:
+                replaced = row.id
+                session.delete(row)
+                session.flush()
+            row = UploadSession(
+                id=uuid.uuid4().hex,
+                job_id=job_id,
+                name=name,
+                size=size,
+                sha256=sha256,
+                chunk_size=chunk_size,
+                chunks=-(-size // chunk_size),
+                created_at=now,
+            )
+            session.add(row)
+            session.flush()
+            return self._upload_record(session, row), replaced
+
+    def upload(self, job_id: str, upload_id: str) -> UploadRecord | None:
+        """The job's upload in progress with this id, with its received chunks, or None."""
+        with self._begin() as session:
+            row = session.get(UploadSession, upload_id)
+            if row is None or row.job_id != job_id:
+                return None
+            return self._upload_record(session, row)
+
+    def uploads(self, job_id: str) -> list[UploadRecord]:
+        """The job's uploads in progress, by name."""
+        query = select(UploadSession).where(UploadSession.job_id == job_id)
+        with self._begin() as session:
+            rows = session.scalars(query.order_by(UploadSession.name)).all()
+            return [self._upload_record(session, row) for row in rows]
+
+    def add_chunk(self, upload_id: str, index: int, size: int, sha256: str) -> UploadRecord:
+        """Record chunk `index` as received (again: the newer replaces it).
+
+        Raises `UploadNotFound` when the upload is gone, `JobStateError` unless its job is
+        'uploading'.
+        """
+        now = self._clock()
+        with self._begin() as session:
+            upload = session.get(UploadSession, upload_id)
+            if upload is None:
+                raise UploadNotFound(upload_id)
+            self._lock_uploading(session, upload.job_id, now, "chunks can be added")
+            row = session.get(UploadChunk, (upload_id, index))
+            if row is None:
+                row = UploadChunk(upload_id=upload_id, index=index)
+                session.add(row)
+            row.size, row.sha256 = size, sha256
+            session.flush()
+            return self._upload_record(session, upload)
+
+    def complete_upload(self, upload_id: str) -> FileRecord:
+        """The upload's file, recorded as the job's (`add_file`); the upload is closed in the
+        same transaction. Raises `UploadNotFound` or `JobStateError`."""
+        now = self._clock()
+        with self._begin() as session:
+            upload = session.get(UploadSession, upload_id)
+            if upload is None:
+                raise UploadNotFound(upload_id)
+            job_id, name, size, sha256 = upload.job_id, upload.name, upload.size, upload.sha256
+            session.delete(upload)
+            return self._add_file(session, job_id, name, size, sha256, now)
+
+    def close_upload(self, upload_id: str) -> bool:
+        """Forget the upload and its chunks' records; False if there was none."""
+        with self._begin() as session:
+            result = session.execute(
+                delete(UploadSession)
+                .where(UploadSession.id == upload_id)
+                .execution_options(synchronize_session=False)
+            )
+            return result.rowcount == 1
+
+    @staticmethod
+    def _upload_record(session: Session, row: UploadSession) -> UploadRecord:
+        query = select(UploadChunk.index).where(UploadChunk.upload_id == row.id)
+        received = tuple(sorted(session.scalars(query)))
+        names = [field.name for field in fields(UploadRecord) if field.name != "received"]
+        return UploadRecord(**{name: getattr(row, name) for name in names}, received=received)
 
     def _raise_not_uploading(self, session: Session, job_id: str, action: str) -> None:
         state = session.scalar(select(Job.state).where(Job.id == job_id))

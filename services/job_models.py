@@ -5,7 +5,8 @@ Terms: a *key* is an API key (only the sha256 hex of its token is stored, with t
 8 characters for display); a *job* is one reconstruction, owned by one key; its *state* is one
 of `STATES` and its *stage* the pipeline stage it is in (a free string here: stage names belong
 to `pipeline/`); a *file* is one uploaded photo (or `transforms.json`), unique by name within its
-job. Times are UTC and timezone-aware on both backends (`UtcDateTime`). Only
+job; an *upload* is a chunked upload of one file still in progress, and its *chunks* the pieces
+received so far. Times are UTC and timezone-aware on both backends (`UtcDateTime`). Only
 `services.job_database` touches the tables; callers get the records (`KeyRecord`, `JobRecord`,
 `FileRecord`, importable from either module), never rows.
 """
@@ -134,6 +135,37 @@ class JobFile(Base):
     uploaded_at: Mapped[datetime] = mapped_column(UtcDateTime)
 
 
+class UploadSession(Base):
+    """A chunked upload of one file into a job (`services.chunked_uploads`): the file's name,
+    `size` in bytes and `sha256` as the client declared them, cut into `chunks` pieces of
+    `chunk_size` bytes (the last one shorter)."""
+
+    __tablename__ = "upload_sessions"
+    __table_args__ = (UniqueConstraint("job_id", "name", name="uq_upload_sessions_job_name"),)
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"))
+    name: Mapped[str] = mapped_column(String(255))
+    size: Mapped[int] = mapped_column(BigInteger)
+    sha256: Mapped[str] = mapped_column(String(64))
+    chunk_size: Mapped[int] = mapped_column(Integer)
+    chunks: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(UtcDateTime)
+
+
+class UploadChunk(Base):
+    """One received chunk of an upload session: its index (0-based), size and sha256 hex."""
+
+    __tablename__ = "upload_chunks"
+
+    upload_id: Mapped[str] = mapped_column(
+        ForeignKey("upload_sessions.id", ondelete="CASCADE"), primary_key=True
+    )
+    index: Mapped[int] = mapped_column(Integer, primary_key=True)
+    size: Mapped[int] = mapped_column(Integer)
+    sha256: Mapped[str] = mapped_column(String(64))
+
+
 # Records: what the repository returns, frozen and detached from any session.
 
 
@@ -186,3 +218,27 @@ class FileRecord:
     size: int
     sha256: str
     uploaded_at: datetime
+
+
+@dataclass(frozen=True)
+class UploadRecord:
+    """A chunked upload in progress; `received` are the indices of the chunks stored so far."""
+
+    id: str
+    job_id: str
+    name: str
+    size: int
+    sha256: str
+    chunk_size: int
+    chunks: int
+    created_at: datetime
+    received: tuple[int, ...] = ()
+
+    def chunk_length(self, index: int) -> int:
+        """Bytes chunk `index` must hold: `chunk_size`, the last one the remainder."""
+        return min(self.chunk_size, self.size - index * self.chunk_size)
+
+    @property
+    def missing(self) -> tuple[int, ...]:
+        have = set(self.received)
+        return tuple(i for i in range(self.chunks) if i not in have)

@@ -118,6 +118,16 @@ def store_zip(
 ) -> list[StoredFile]:
     """Check every entry of an uploaded zip, then store its photos (all or none)."""
     path, _, _ = spool(stream, settings.max_upload_bytes, "the zip")
+    try:
+        return store_zip_file(store, job_id, path, settings)
+    finally:
+        path.unlink(missing_ok=True)
+
+
+def store_zip_file(
+    store: ArtifactStore, job_id: str, path: Path, settings: Settings
+) -> list[StoredFile]:
+    """`store_zip` of a zip already in a local file."""
     stored: list[StoredFile] = []
     try:
         with zipfile.ZipFile(path) as archive:
@@ -132,9 +142,19 @@ def store_zip(
         for done in stored:  # all or nothing
             store.delete(job_key(job_id, f"upload/{done.name}"))
         raise
-    finally:
-        path.unlink(missing_ok=True)
     return stored
+
+
+def job_limit_refusal(
+    previous: dict[str, int], added: dict[str, int], settings: Settings
+) -> str | None:
+    """Why the job's files (name -> bytes) would pass a job limit with `added`, or None."""
+    after = previous | added
+    if len(after) > settings.max_images:
+        return f"a job takes at most {settings.max_images} photos"
+    if sum(after.values()) > settings.max_upload_bytes:
+        return f"the job's upload would pass {settings.max_upload_bytes:,} bytes"
+    return None
 
 
 def _checked_entries(archive: zipfile.ZipFile, settings: Settings) -> Iterator[zipfile.ZipInfo]:

@@ -1,25 +1,35 @@
 """The FastAPI application, built by `create_app` (no import-time globals: tests build their
 own with their own settings).
 
-The app owns one `JobRepository` (the job database), one artifact store and, unless told not
-to, one `Dispatcher` that runs committed jobs as driver processes; they start and stop with the
-app (lifespan). A user's mistake (`InputError`) is answered 422 with its message; every other
-error is a 500 without internals.
+The app owns one `JobRepository` (the job database), one artifact store, its Prometheus
+metrics (`/metrics`, `services.metrics`) and, unless told not to, one `Dispatcher` that runs
+committed jobs as driver processes; the dispatcher starts and stops with the app (lifespan).
+A user's mistake (`InputError`) is answered 422 with its message; every other error is a 500
+without internals.
 """
 
 from __future__ import annotations
 
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
+from fastapi import FastAPI, Request, Response
+from fastapi.responses import JSONResponse, PlainTextResponse
+from prometheus_client import CONTENT_TYPE_LATEST
 
-from pipeline.errors import InputError
-from services.api.routes import jobs
+from pipeline.errors import ArtifactNotFound, InputError
+from services.api.routes import dashboard, jobs, uploads, viewer
 from services.dispatcher import Dispatcher
-from services.job_database import JobRepository, JobStateError, create_schema, make_engine
+from services.job_database import (
+    JobRecord,
+    JobRepository,
+    JobStateError,
+    create_schema,
+    make_engine,
+)
+from services.metrics import HttpMetrics, ServiceMetrics
 from services.settings import Settings
 from workers.artifact_store import open_store
+from workers.stage_manifest import job_key
 
 
 def create_app(settings: Settings | None = None, *, dispatch: bool = True) -> FastAPI:
@@ -28,7 +38,23 @@ def create_app(settings: Settings | None = None, *, dispatch: bool = True) -> Fa
     engine = make_engine(settings.database)
     create_schema(engine)
     repository = JobRepository(engine)
-    dispatcher = Dispatcher(repository, settings) if dispatch else None
+    store = open_store(settings.store)
+    metrics = ServiceMetrics(repository.counts_by_state)
+
+    def claimed(job: JobRecord) -> None:
+        metrics.job_claimed((job.started_at - job.queued_at).total_seconds())
+
+    def finished(job_id: str) -> None:
+        try:
+            metrics.job_timings(store.get_json(job_key(job_id, "report/timings.json")))
+        except ArtifactNotFound:
+            pass  # the driver ended before writing its time table
+
+    dispatcher = (
+        Dispatcher(repository, settings, on_claimed=claimed, on_finished=finished)
+        if dispatch
+        else None
+    )
 
     @asynccontextmanager
     async def lifespan(_: FastAPI):
@@ -47,10 +73,15 @@ def create_app(settings: Settings | None = None, *, dispatch: bool = True) -> Fa
     )
     app.state.settings = settings
     app.state.repository = repository
-    app.state.store = open_store(settings.store)
+    app.state.store = store
+    app.state.metrics = metrics
     app.state.dispatcher = dispatcher
     app.state.dispatcher_cancel = dispatcher.cancel if dispatcher else (lambda _: None)
     app.include_router(jobs.router)
+    app.include_router(viewer.router)
+    app.include_router(uploads.router)
+    app.include_router(dashboard.router)
+    app.add_middleware(HttpMetrics, metrics=metrics)
 
     @app.exception_handler(JobStateError)
     async def state_error(_: Request, err: JobStateError) -> JSONResponse:
@@ -63,5 +94,10 @@ def create_app(settings: Settings | None = None, *, dispatch: bool = True) -> Fa
     @app.get("/healthz", tags=["service"])
     def healthz() -> dict:
         return {"status": "ok"}
+
+    @app.get("/metrics", tags=["service"], response_class=PlainTextResponse)
+    def prometheus_metrics() -> Response:
+        """Prometheus metrics (text exposition format); no API key needed."""
+        return Response(metrics.exposition(), media_type=CONTENT_TYPE_LATEST)
 
     return app

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
@@ -59,10 +59,47 @@ class UploadPublic(BaseModel):
     upload_bytes: int
 
 
+class UploadCreate(BaseModel):
+    name: str = Field(min_length=1, max_length=255, description="the file's name")
+    size: int = Field(ge=1, description="the file's size in bytes")
+    sha256: str = Field(pattern="^[0-9a-fA-F]{64}$", description="the file's sha256, hex")
+    chunk_size: int | None = Field(
+        None, description="bytes per chunk (16 KiB..64 MiB); the server's default if left out"
+    )
+
+
+class UploadSessionPublic(BaseModel):
+    id: str
+    name: str
+    size: int
+    sha256: str
+    chunk_size: int
+    chunks: int
+    received: list[int] = Field(description="indices of the chunks stored so far")
+    missing: list[int] = Field(description="indices still to PUT")
+    received_bytes: int
+    links: dict[str, str]
+
+
 class ArtifactPublic(BaseModel):
     key: str
     size: int
 
 
 class Problem(BaseModel):
-    detail: str
+    """Every refusal: `detail` says what is wrong (for a malformed request, FastAPI's list of
+    validation errors)."""
+
+    detail: str | list[dict[str, Any]]
+
+
+REFUSALS = {
+    status: {"model": Problem, "description": description}
+    for status, description in {
+        401: "no API key, or not a valid one",
+        404: "no such job (or upload, or artifact) for this API key",
+        409: "the job is not in a state that allows this",
+        413: "over a size or count limit",
+        422: "a malformed request, or input Kiln cannot use",
+    }.items()
+}

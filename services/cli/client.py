@@ -1,24 +1,32 @@
 """`kiln submit`, `kiln status`, `kiln fetch`: the REST API from the command line.
 
 The server is `--server` or `KILN_SERVER` (default http://127.0.0.1:8000), the key `--key` or
-`KILN_API_KEY`. `submit` creates a job, uploads the photos (a folder, files or a zip) in
-batches with a progress bar, commits it and, with `--wait`, follows it to the end; `--json`
-prints the job's final status object as the last line. A refusal by the server prints its
-message and exits with status 2.
+`KILN_API_KEY`. `submit` creates a job, uploads the photos (a folder, files or a zip) with a
+progress bar, commits it and, with `--wait`, follows it to the end; `--json` prints the job's
+final status object as the last line. A refusal by the server prints its message and exits
+with status 2.
+
+Every file goes up as a chunked upload (`services.chunked_uploads`), small ones too: one code
+path, each file's sha256 checked by the server, a chunk lost to the network sent again
+(`CHUNK_RETRIES` times, then the upload's status says which are still missing), and the
+server never holds more than one chunk of a request. A small photo costs three requests
+instead of a share of one multipart request, which over any link is little beside the bytes.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from pipeline.errors import InputError
-from services.cli.console import out_console, progress_bar
+from services.cli.console import err_console, out_console, progress_bar
 
-BATCH_BYTES = 64 << 20  # photos per upload request, by size
+CHUNK_RETRIES = 5
 FINISHED = ("succeeded", "failed", "cancelled")
 
 
@@ -30,6 +38,12 @@ def add_parser(subparsers) -> None:
     submit.add_argument("--preset", default="preview", help="tiny, preview, standard, paper")
     submit.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     submit.add_argument("--wait", action="store_true", help="follow the job until it ends")
+    submit.add_argument(
+        "--job",
+        metavar="ID",
+        help="continue the upload of this job (one that stopped before its commit): photos "
+        "it holds are skipped, chunked uploads in progress resume",
+    )
     _common(submit)
     submit.set_defaults(run=run_submit)
 
@@ -82,6 +96,27 @@ class Client:
             raise InputError(f"the server refused ({response.status_code}): {detail}")
         return response
 
+    def put_chunk(self, path: str, data: bytes) -> dict | None:
+        """PUT one chunk; the upload's status, or None when the network or the server failed
+        it (the caller asks for the status and sends what is missing again)."""
+        import httpx
+
+        headers = {
+            "Content-Type": "application/octet-stream",
+            "X-Chunk-SHA256": hashlib.sha256(data).hexdigest(),
+        }
+        try:
+            response = self.http.put(path, content=data, headers=headers)
+        except httpx.HTTPError:
+            return None
+        if response.status_code >= 500:
+            return None
+        if response.status_code >= 400:
+            raise InputError(
+                f"the server refused ({response.status_code}): {response.json()['detail']}"
+            )
+        return response.json()
+
     def download(self, path: str, target: Path) -> None:
         """Stream an artifact to `target` (following a redirect to presigned storage)."""
         with self.http.stream("GET", path, follow_redirects=True) as response:
@@ -107,39 +142,76 @@ def photo_files(paths: list[Path]) -> list[Path]:
     return files
 
 
-def _batches(files: list[Path]) -> list[list[Path]]:
-    batches, current, size = [], [], 0
-    for path in files:
-        if current and size + path.stat().st_size > BATCH_BYTES:
-            batches.append(current)
-            current, size = [], 0
-        current.append(path)
-        size += path.stat().st_size
-    return [*batches, current] if current else batches
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        while block := handle.read(1 << 20):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def upload_file(client: Client, job_id: str, path: Path, sent: Callable[[int], None]) -> dict:
+    """One file as a chunked upload, resuming one in progress for the same content; `sent`
+    is told each chunk's bytes. Returns the stored file (name, size, sha256)."""
+    body = {"name": path.name, "size": path.stat().st_size, "sha256": file_sha256(path)}
+    upload = client.call("POST", f"/v1/jobs/{job_id}/uploads", json=body).json()
+    base = upload["links"]["self"]
+    sent(upload["received_bytes"])
+    with path.open("rb") as handle:
+        for _ in range(CHUNK_RETRIES):
+            for index in upload["missing"]:
+                handle.seek(index * upload["chunk_size"])
+                data = handle.read(upload["chunk_size"])
+                if client.put_chunk(f"{base}/chunks/{index}", data) is not None:
+                    sent(len(data))
+            upload = client.call("GET", base).json()  # what really arrived
+            if not upload["missing"]:
+                break
+            time.sleep(1.0)
+        else:
+            missing = len(upload["missing"])
+            raise InputError(f"{path.name}: {missing} chunk(s) did not arrive after retries")
+    return client.call("POST", upload["links"]["complete"]).json()
 
 
 def run_submit(args: argparse.Namespace) -> int:
     client = Client(args.server, args.key)
     files = photo_files(args.photos)
     body = {"method": args.method, "preset": args.preset, "overrides": args.overrides}
-    job = client.call("POST", "/v1/jobs", json=body).json()
+    if args.job:
+        job = client.call("GET", f"/v1/jobs/{args.job}").json()
+        if job["state"] != "uploading":
+            raise InputError(f"job {job['id']} is {job['state']}: its upload is closed")
+        held = {(f["name"], f["size"], f["sha256"]) for f in _files(client, job["id"])}
+        files = [p for p in files if (p.name, p.stat().st_size, file_sha256(p)) not in held]
+    else:
+        job = client.call("POST", "/v1/jobs", json=body).json()
+    err_console.print(
+        f"job {job['id']}: uploading {len(files)} file(s); if this stops, run the same "
+        f"command with --job {job['id']} to continue"
+    )
+    total = sum(path.stat().st_size for path in files) or 1
     with progress_bar("upload") as update:
-        sent = 0
-        for batch in _batches(files):
-            handles = [path.open("rb") for path in batch]
-            try:
-                parts = [("files", (p.name, h)) for p, h in zip(batch, handles, strict=True)]
-                client.call("PUT", f"/v1/jobs/{job['id']}/files", files=parts)
-            finally:
-                for handle in handles:
-                    handle.close()
-            sent += len(batch)
-            update(sent / len(files), f"{sent}/{len(files)} files")
+        sent, done = 0, 0
+
+        def count(size: int) -> None:
+            nonlocal sent
+            sent += size
+            update(min(sent / total, 1.0), f"{done}/{len(files)} files, {sent / 2**20:.1f} MiB")
+
+        for path in files:
+            upload_file(client, job["id"], path, count)
+            done += 1
+            count(0)
     job = client.call("POST", f"/v1/jobs/{job['id']}/commit").json()
     if args.wait:
         job = _follow(client, job["id"])
     _report(job, args.json)
     return 0 if job["state"] != "failed" else 1
+
+
+def _files(client: Client, job_id: str) -> list[dict]:
+    return client.call("GET", f"/v1/jobs/{job_id}/files").json()
 
 
 def _follow(client: Client, job_id: str) -> dict:

@@ -3,10 +3,11 @@
 Renders the sample scene, starts the REST API on 127.0.0.1 (the embedded defaults: SQLite and
 a directory store under `--out`, a local Ray for the job's driver process), and is its own
 client: it creates an API key and a job, uploads the photos, commits, follows the job stage by
-stage, then prints the time table, the held-out quality table, where the scene is (file and
-URL), a signed web-viewer link (for `kiln serve` on the same data folder) and how the recovered
-cameras compare with the true ones. A second run with the same
-preset and settings finds its job (by idempotency key) and prints it again without re-running.
+stage, then prints the time table, the held-out quality table, where the scene is, a signed
+web-viewer link and how the recovered cameras compare with the true ones; then it keeps
+serving the API and the viewer until Ctrl-C (`--exit` stops after printing). A second run with
+the same preset and settings finds its job (by idempotency key) and prints it again without
+re-running.
 """
 
 from __future__ import annotations
@@ -35,9 +36,10 @@ def add_parser(subparsers) -> None:
         "mesh), start the REST API on 127.0.0.1 with the embedded defaults, and submit the "
         "photos to it as a job that runs every stage (ingest, poses with COLMAP, field, grid, "
         "mesh, simplify, appearance, export, evaluate). Prints the per-stage time table, the "
-        "held-out quality table and where scene.glb.gz is, and checks the recovered cameras "
-        "against the true ones. At the default `preview` preset the field alone takes 10-17 "
-        "minutes on 2 CPU cores; `--preset tiny --views 24` takes about 2 minutes in all.",
+        "held-out quality table, where scene.glb.gz is and a web-viewer link, and keeps "
+        "serving until Ctrl-C (--exit stops after printing); it also checks the recovered "
+        "cameras against the true ones. At the default `preview` preset the field alone takes "
+        "10-17 minutes on 2 CPU cores; `--preset tiny --views 24` takes about 2 minutes in all.",
     )
     parser.add_argument(
         "--out",
@@ -47,6 +49,15 @@ def add_parser(subparsers) -> None:
         help="working folder (default kiln-data/demo); a second run finds its finished job",
     )
     parser.add_argument("--views", type=int, default=48, help="sample photos (default 48)")
+    parser.add_argument(
+        "--port",
+        type=int,
+        default=8000,
+        help="the embedded API's port (default 8000; if taken, any)",
+    )
+    parser.add_argument(
+        "--exit", action="store_true", help="stop after printing (default: serve until Ctrl-C)"
+    )
     add_config_options(parser, default_preset="preview")
     parser.set_defaults(run=run)
 
@@ -82,17 +93,35 @@ def run(args: argparse.Namespace) -> int:
             progress=lambda done, total: update(done / total, f"{done}/{total} views"),
         )
     settings = Settings(data_dir=args.out / "service")
-    with _EmbeddedServer(settings) as server:
+    with _EmbeddedServer(settings, args.port) as server:
         client = Client(server.url, server.token)
         overrides = assignments(args)
         job = _find_or_submit(client, args, sample_dir / "images", overrides)
         if job["state"] not in FINISHED:
             job = _follow(client, job)
-        timings = _get_json(client, job, "report/timings.json")
-        metrics = _get_json(client, job, "report/metrics.json")
+        _report(client, job, settings, sample_dir)
         viewer = None
         if job["state"] == "succeeded":
-            viewer = client.call("GET", f"/v1/jobs/{job['id']}/viewer").json()["url"]
+            viewer = server.url + client.call("GET", f"/v1/jobs/{job['id']}/viewer").json()["url"]
+            out_console.print(f"viewer: {viewer}", soft_wrap=True)  # one line, to copy
+        out_console.print(f"demo finished in {time.perf_counter() - start:.1f} s")
+        if viewer and not args.exit:
+            err_console.print(
+                f"serving the API and the viewer at {server.url} until Ctrl-C (--exit: stop "
+                f"here; later: KILN_DATA_DIR={settings.data_dir} kiln serve, then the link)"
+            )
+            try:
+                while server.thread.is_alive():
+                    time.sleep(1.0)
+            except KeyboardInterrupt:
+                pass
+    return 0 if job["state"] == "succeeded" else 1
+
+
+def _report(client: Client, job: dict, settings, sample_dir: Path) -> None:
+    """The time table, the quality table, where the files are, the cameras' errors."""
+    timings = _get_json(client, job, "report/timings.json")
+    metrics = _get_json(client, job, "report/metrics.json")
     job_dir = settings.data_dir.resolve() / "store" / "jobs" / job["id"]
     if timings:
         out_console.print(time_table(timings))
@@ -101,28 +130,16 @@ def run(args: argparse.Namespace) -> int:
     line = f"job {job['id']}: {job['state']}"
     if job["error"]:
         line += f"; stage {job['error_stage']} failed: {job['error']}"
-    out_console.print(f"{line}; artifacts in {job_dir}")
+    out_console.print(f"{line}; artifacts in {job_dir}", soft_wrap=True)
     scene = job_dir / "export" / "scene.glb.gz"
     if scene.is_file():
-        out_console.print(f"scene: {scene}")
-        out_console.print(
-            f"  over REST: KILN_DATA_DIR={settings.data_dir} kiln serve, then GET "
-            f"/v1/jobs/{job['id']}/artifacts/export/scene.glb.gz"
-        )
-    if viewer:
-        out_console.print(
-            f"viewer: http://127.0.0.1:8000{viewer}\n"
-            f"  (serve it first: KILN_DATA_DIR={settings.data_dir} kiln serve --port 8000; "
-            "the link works without an API key for 7 days)"
-        )
+        out_console.print(f"scene: {scene}", soft_wrap=True)
     if (job_dir / "poses" / "sparse").is_dir():
         errors = compare_to_reference(
             read_reference_cameras(job_dir / "poses" / "sparse"),
             read_reference_cameras(sample_dir / "transforms.json"),
         )
         out_console.print(key_value_table("recovered cameras vs the true ones", errors))
-    out_console.print(f"demo finished in {time.perf_counter() - start:.1f} s")
-    return 0 if job["state"] == "succeeded" else 1
 
 
 def _find_or_submit(client: Client, args, photos: Path, overrides: list[str]) -> dict:
@@ -183,6 +200,18 @@ def _get_json(client: Client, job: dict, key: str) -> dict | None:
     return client.call("GET", f"/v1/jobs/{job['id']}/artifacts/{key}").json()
 
 
+def _free_port(wanted: int) -> int:
+    """`wanted` if it can be bound on 127.0.0.1, else a port the system picks."""
+    for port in (wanted, 0) if wanted else (0,):
+        with socket.socket() as probe:
+            try:
+                probe.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return probe.getsockname()[1]
+    raise RuntimeError("no free port on 127.0.0.1")
+
+
 def _demo_key(repository, path: Path) -> str:
     """The demo's API key, kept in `path` (mode 600) so that a later run finds its jobs."""
     if path.is_file() and repository.authenticate(token := path.read_text().strip()):
@@ -194,10 +223,12 @@ def _demo_key(repository, path: Path) -> str:
 
 
 class _EmbeddedServer:
-    """The API with its dispatcher on 127.0.0.1, a free port, in this process; an API key."""
+    """The API with its dispatcher on 127.0.0.1 in this process (at `port`, or a free port when
+    that one is taken or 0); an API key."""
 
-    def __init__(self, settings):
+    def __init__(self, settings, port: int):
         self.settings = settings
+        self.port = port
 
     def __enter__(self) -> _EmbeddedServer:
         import uvicorn
@@ -209,9 +240,7 @@ class _EmbeddedServer:
         create_schema(engine)
         self.token = _demo_key(JobRepository(engine), self.settings.data_dir / "demo-api-key")
         engine.dispose()
-        with socket.socket() as probe:
-            probe.bind(("127.0.0.1", 0))
-            port = probe.getsockname()[1]
+        port = _free_port(self.port)
         self.url = f"http://127.0.0.1:{port}"
         config = uvicorn.Config(
             create_app(self.settings), host="127.0.0.1", port=port, log_level="warning"

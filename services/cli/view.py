@@ -18,7 +18,6 @@ import webbrowser
 from pathlib import Path
 
 from pipeline.errors import InputError
-from pipeline.gltf_export import gzip_bytes
 from services.cli.console import err_console, out_console
 
 
@@ -51,6 +50,7 @@ def find_scene(path: Path) -> Path:
 
 def lay_out(scene: Path, folder: Path) -> Path:
     """`folder/scene.glb.gz` (linked, or gzipped from a .glb) and `folder/viewer/index.html`."""
+    from pipeline.gltf_export import gzip_bytes  # loads JAX: only when a .glb is given
     from pipeline.viewer_bundle import write_viewer
 
     target = folder / "scene.glb.gz"

@@ -21,6 +21,7 @@ from services.job_database import (
     JobNotFound,
     JobRepository,
     JobStateError,
+    UploadNotFound,
     create_schema,
     make_engine,
 )
@@ -96,6 +97,8 @@ def engine(request, tmp_path):
     create_schema(engine)
     yield engine
     Base.metadata.drop_all(engine)
+    with engine.begin() as connection:  # the next test migrates the database afresh
+        connection.execute(text("DROP TABLE alembic_version"))
     engine.dispose()
 
 
@@ -440,3 +443,46 @@ def test_sqlite_engine_uses_wal_foreign_keys_and_a_busy_timeout(tmp_path):
         assert connection.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
         assert connection.exec_driver_sql("PRAGMA busy_timeout").scalar() >= 1000
     engine.dispose()
+
+
+def test_an_upload_resumes_replaces_and_completes_into_a_file(repo, key, engine):
+    job = new_job(repo, key)
+    upload, replaced = repo.open_upload(job.id, "a.jpg", 100, "1" * 64, 40)
+    assert replaced is None and upload.chunks == 3 and upload.missing == (0, 1, 2)
+    assert [upload.chunk_length(i) for i in range(3)] == [40, 40, 20]
+    repo.add_chunk(upload.id, 2, 20, "c" * 64)
+    again = repo.add_chunk(upload.id, 2, 20, "d" * 64)  # a repeated chunk replaces the first
+    assert again.received == (2,) and again.missing == (0, 1)
+    resumed, replaced = repo.open_upload(job.id, "a.jpg", 100, "1" * 64, 999)
+    assert (resumed.id, resumed.chunk_size, resumed.received, replaced) == (
+        upload.id,
+        40,
+        (2,),
+        None,
+    )
+    other, replaced = repo.open_upload(job.id, "a.jpg", 100, "2" * 64, 50)
+    assert replaced == upload.id and other.received == () and other.chunks == 2
+    assert repo.upload(job.id, upload.id) is None and repo.upload("other", other.id) is None
+    with engine.connect() as connection:  # the replaced upload's chunks went with it
+        assert connection.execute(text("SELECT count(*) FROM upload_chunks")).scalar() == 0
+    for index in range(2):
+        repo.add_chunk(other.id, index, 50, "e" * 64)
+    stored = repo.complete_upload(other.id)
+    assert (stored.name, stored.size, stored.sha256) == ("a.jpg", 100, "2" * 64)
+    assert repo.uploads(job.id) == [] and repo.job(job.id).upload_bytes == 100
+    with pytest.raises(UploadNotFound, match="in progress"):
+        repo.add_chunk(other.id, 0, 50, "e" * 64)
+
+
+def test_uploads_are_refused_once_committed_and_go_with_the_job(repo, key, job_in):
+    job = job_in("queued")
+    with pytest.raises(JobStateError, match="queued"):
+        repo.open_upload(job.id, "a.jpg", 10, "1" * 64, 16384)
+    open_job = new_job(repo, key)
+    upload, _ = repo.open_upload(open_job.id, "a.jpg", 10, "1" * 64, 16384)
+    repo.add_chunk(upload.id, 0, 10, "1" * 64)
+    assert repo.request_cancel(open_job.id)
+    with pytest.raises(JobStateError, match="cancelled"):
+        repo.add_chunk(upload.id, 0, 10, "1" * 64)
+    assert repo.delete_job(open_job.id)
+    assert repo.upload(open_job.id, upload.id) is None

@@ -12,6 +12,7 @@ from pipeline.config import resolve
 from pipeline.errors import ArtifactNotFound, InputError
 from services.api.deps import CurrentKey, OwnedJob, RepositoryDep, SettingsDep, StoreDep
 from services.api.schemas import (
+    REFUSALS,
     ArtifactPublic,
     FilePublic,
     JobCreate,
@@ -20,16 +21,24 @@ from services.api.schemas import (
     JobState,
     UploadPublic,
 )
-from services.job_database import JobRecord
-from services.photo_uploads import UploadRefused, store_photo, store_zip
-from workers.artifact_store import check_key
+from services.job_database import JobRecord, JobRepository
+from services.photo_uploads import (
+    StoredFile,
+    UploadRefused,
+    job_limit_refusal,
+    store_photo,
+    store_zip,
+)
+from services.settings import Settings
+from workers.artifact_store import ArtifactStore, check_key
 from workers.stage_manifest import job_key, job_prefix
 from workers.stage_names import STAGE_NAMES
 from workers.stage_timings import HEADERS, format_notes, format_rows
 from workers.stages.ingest import seal_upload
 
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=REFUSALS)
 FINISHED = ("succeeded", "failed", "cancelled")
+MAX_OFFSET = 1 << 31  # past it a database integer overflows; no one has that many jobs
 
 
 def public(job: JobRecord) -> JobPublic:
@@ -37,6 +46,7 @@ def public(job: JobRecord) -> JobPublic:
     links = {"self": base, "artifacts": f"{base}/artifacts", "timings": f"{base}/timings"}
     if job.state == "succeeded":
         links["scene"] = f"{base}/artifacts/export/scene.glb.gz"
+        links["viewer"] = f"{base}/viewer"
     return JobPublic(
         **{name: getattr(job, name) for name in JobPublic.model_fields if name != "links"},
         links=links,
@@ -60,7 +70,7 @@ def list_jobs(
     key: CurrentKey,
     repository: RepositoryDep,
     state: JobState | None = None,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
     limit: Annotated[int, Query(ge=1, le=200)] = 50,
 ) -> JobsPublic:
     jobs, total = repository.list_jobs(key, state=state, offset=offset, limit=limit)
@@ -72,16 +82,24 @@ def get_job(job: OwnedJob) -> JobPublic:
     return public(job)
 
 
+@router.get("/{job_id}/files", response_model=list[FilePublic])
+def list_files(job: OwnedJob, repository: RepositoryDep) -> list[FilePublic]:
+    """The photos uploaded so far, with their sizes and sha256 (a client resuming an upload
+    skips those it holds too)."""
+    return [FilePublic(name=f.name, size=f.size, sha256=f.sha256) for f in repository.files(job.id)]
+
+
 @router.put("/{job_id}/files", response_model=UploadPublic)
 def upload_files(
     job: OwnedJob,
     files: list[UploadFile],
+    request: Request,
     repository: RepositoryDep,
     store: StoreDep,
     settings: SettingsDep,
 ) -> UploadPublic:
     """Photos as multipart `files` (one or many; a `.zip` is unpacked). A file of a name
-    already uploaded replaces it."""
+    already uploaded replaces it. For large or many files, `/uploads` (chunked, resumable)."""
     if job.state != "uploading":
         raise HTTPException(409, f"job {job.id} is {job.state}: uploads are closed once committed")
     stored = []
@@ -96,24 +114,8 @@ def upload_files(
         for done in stored:
             store.delete(job_key(job.id, f"upload/{done.name}"))
         raise HTTPException(err.status, str(err)) from None
-    # Limits on the job as a whole. A refusal drops the names this request added; a name it
-    # replaced already holds the new photo in the store, so the record follows it.
-    previous = {f.name: f.size for f in repository.files(job.id)}
-    after = previous | {s.name: s.size for s in stored}
-    refusal = None
-    if len(after) > settings.max_images:
-        refusal = f"a job takes at most {settings.max_images} photos"
-    elif sum(after.values()) > settings.max_upload_bytes:
-        refusal = f"the job's upload would pass {settings.max_upload_bytes:,} bytes"
-    if refusal:
-        for done in stored:
-            if done.name in previous:
-                repository.add_file(job.id, done.name, done.size, done.sha256)
-            else:
-                store.delete(job_key(job.id, f"upload/{done.name}"))
-        raise HTTPException(413, refusal)
-    for done in stored:
-        repository.add_file(job.id, done.name, done.size, done.sha256)
+    record_stored(job.id, stored, repository, store, settings)
+    request.app.state.metrics.upload_bytes.labels(via="multipart").inc(sum(s.size for s in stored))
     updated = repository.job(job.id)
     return UploadPublic(
         stored=[FilePublic(name=s.name, size=s.size, sha256=s.sha256) for s in stored],
@@ -122,11 +124,39 @@ def upload_files(
     )
 
 
+def record_stored(
+    job_id: str,
+    stored: list[StoredFile],
+    repository: JobRepository,
+    store: ArtifactStore,
+    settings: Settings,
+) -> None:
+    """Record files just stored under `upload/` as the job's, or, past a job limit, refuse
+    them (413) and delete those that were new. A name they replaced already holds the new
+    photo in the store, so its record follows it."""
+    previous = {f.name: f.size for f in repository.files(job_id)}
+    refusal = job_limit_refusal(previous, {s.name: s.size for s in stored}, settings)
+    for done in stored:
+        if not refusal or done.name in previous:
+            repository.add_file(job_id, done.name, done.size, done.sha256)
+        else:
+            store.delete(job_key(job_id, f"upload/{done.name}"))
+    if refusal:
+        raise HTTPException(413, refusal)
+
+
 @router.post("/{job_id}/commit", response_model=JobPublic)
 def commit_job(job: OwnedJob, repository: RepositoryDep, store: StoreDep) -> JobPublic:
     """Close the upload and queue the job."""
     if job.state != "uploading":
         raise HTTPException(409, f"job {job.id} is {job.state}, not uploading")
+    if pending := repository.uploads(job.id):
+        names = ", ".join(upload.name for upload in pending)
+        raise HTTPException(
+            409,
+            f"{len(pending)} chunked upload(s) are not complete ({names}): complete them, or "
+            f"DELETE /v1/jobs/{job.id}/uploads/<id> to leave them out",
+        )
     names = {f.name for f in repository.files(job.id)}
     if len(names) < 3 and "transforms.json" not in names:
         raise HTTPException(422, f"only {len(names)} photo(s) uploaded; Kiln needs at least 3")

@@ -1,0 +1,1 @@
+"""The job database's alembic migrations (`services.job_database.migrate` applies them)."""
