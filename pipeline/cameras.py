@@ -84,9 +84,9 @@ class Camera:
     def to_dict(self, name: str | None = None) -> dict:
         """JSON-able: intrinsics, size and `c2w` as 3 rows of 4 (the viewer reads this too)."""
         out = {"name": name} if name is not None else {}
-        out.update(fx=self.fx, fy=self.fy, cx=self.cx, cy=self.cy)
-        out.update(width=self.width, height=self.height, c2w=self.c2w.tolist())
-        return {k: float(v) if isinstance(v, np.floating) else v for k, v in out.items()}
+        out.update({k: float(getattr(self, k)) for k in ("fx", "fy", "cx", "cy")})
+        out.update(width=int(self.width), height=int(self.height), c2w=self.c2w.tolist())
+        return out
 
     @classmethod
     def from_dict(cls, data: dict) -> Camera:

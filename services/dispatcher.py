@@ -37,6 +37,7 @@ class _Running:
     job_id: str
     process: subprocess.Popen
     config_path: Path
+    stderr_path: Path
     cancelled: bool = False
     result: dict | None = None
     reader: threading.Thread | None = field(default=None, repr=False)
@@ -133,11 +134,16 @@ class Dispatcher:
         env = dict(os.environ)
         if self.settings.ray_address:
             env["RAY_ADDRESS"] = self.settings.ray_address
-        process = subprocess.Popen(
-            command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env,
-            start_new_session=True,
-        )  # fmt: skip
-        run = _Running(job.id, process, Path(handle.name))
+        # The driver's stderr (Ray's and Python's complaints, a traceback) is kept per job, so a
+        # driver that dies without a result still says why.
+        stderr_path = self.settings.data_dir / "drivers" / f"{job.id}.stderr"
+        stderr_path.parent.mkdir(parents=True, exist_ok=True)
+        with stderr_path.open("wb") as stderr:
+            process = subprocess.Popen(
+                command, stdout=subprocess.PIPE, stderr=stderr, text=True, env=env,
+                start_new_session=True,
+            )  # fmt: skip
+        run = _Running(job.id, process, Path(handle.name), stderr_path)
         run.reader = threading.Thread(target=self._read, args=(run,), daemon=True)
         run.reader.start()
         with self._lock:
@@ -167,8 +173,13 @@ class Dispatcher:
             self.repository.finish(run.job_id, "cancelled", error="cancelled on request")
         elif result is None:
             code = run.process.returncode
+            why = _last_line(run.stderr_path)
             self.repository.finish(
-                run.job_id, "failed", error=f"the job's driver exited with status {code}"
+                run.job_id,
+                "failed",
+                error=f"the job's driver exited with status {code}"
+                + (f": {why}" if why else "")
+                + f" (its stderr: {run.stderr_path})",
             )
         elif result["status"] == "succeeded":
             self.repository.finish(run.job_id, "succeeded")
@@ -209,3 +220,15 @@ def _terminate(process: subprocess.Popen) -> None:
         os.killpg(process.pid, 9)
     except ProcessLookupError:
         pass
+
+
+def _last_line(path: Path, limit: int = 300) -> str:
+    """The last non-blank line of a file (a traceback's exception), at most `limit` chars."""
+    try:
+        with path.open("rb") as file:
+            file.seek(max(0, path.stat().st_size - 8192))
+            lines = file.read().decode("utf-8", "replace").splitlines()
+    except OSError:
+        return ""
+    last = next((line.strip() for line in reversed(lines) if line.strip()), "")
+    return last[:limit]

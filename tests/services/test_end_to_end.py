@@ -219,6 +219,13 @@ def check_dashboard(url: str, token: str, job: dict, timings: dict, shot: Path) 
         listed = page.evaluate(JOB_JS % job["id"])
         points = page.evaluate("document.querySelector('#psnr-curve polyline').dataset.points")
         assert page.evaluate("window.kilnDashboard.error") is None
+        # the job's viewer, through the signed link the dashboard shows
+        viewer_url = page.wait_for(
+            "!document.getElementById('detail-viewer').hidden && "
+            "document.getElementById('detail-viewer').href"
+        )
+        viewer = browser.open(viewer_url)
+        faces = viewer.evaluate("kiln.ready.then(() => kiln.faces)", timeout=60)
         # a page opened later finds the key it kept; forgetting it asks for one again
         again = browser.open(f"{url}/dashboard")
         again.wait_for(f"!!document.querySelector('#jobs tr[data-job-id=\"{job['id']}\"]')")
@@ -247,3 +254,5 @@ def check_dashboard(url: str, token: str, job: dict, timings: dict, shot: Path) 
         assert share == pytest.approx(want or 0, rel=1e-9)
     field = next(r for r in stages if r["stage"] == "field")
     assert int(points) == len(field["figures"]["curve"]["step"])
+    exported = next(r for r in stages if r["stage"] == "export")
+    assert faces == exported["figures"]["faces"]

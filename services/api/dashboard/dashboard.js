@@ -197,6 +197,7 @@ function drawDetail(job, timings) {
   $("detail-id").textContent = job.id;
   $("detail-state").textContent = job.state;
   $("detail-state").className = "state " + job.state;
+  showViewerLink(job);
   $("no-timings").hidden = timings !== null;
   $("timings-block").hidden = timings === null;
   const field = timings && timings.stages.find((s) => s.stage === "field");
@@ -207,6 +208,27 @@ function drawDetail(job, timings) {
     drawCurve("loss-curve", curve.step, curve.loss);
     drawCurve("psnr-curve", curve.step, curve.psnr);
   }
+}
+
+// A succeeded job's signed viewer link (GET /v1/jobs/{id}/viewer), asked for once per job.
+function showViewerLink(job) {
+  const link = $("detail-viewer");
+  if (job.state !== "succeeded") {
+    link.hidden = true;
+    link.dataset.job = "";
+    return;
+  }
+  if (link.dataset.job === job.id) return;
+  link.dataset.job = job.id;
+  link.hidden = true;
+  api(`/v1/jobs/${job.id}/viewer`).then(
+    (answer) => {
+      if (link.dataset.job !== job.id) return;
+      link.href = answer.url;
+      link.hidden = false;
+    },
+    () => { link.dataset.job = ""; },
+  );
 }
 
 function askForKey(message) {
