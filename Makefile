@@ -33,6 +33,7 @@ test: $(STAMP) $(GLTF_VALIDATOR_STAMP) chromium
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/yamllint --strict .
 
 install: $(STAMP) $(GLTF_VALIDATOR_STAMP) chromium
 

@@ -53,6 +53,12 @@ def _viewer(args: argparse.Namespace) -> dict:
     return benchmark_viewer(scenes=args.scene, size=(int(width), int(height)), frames=args.frames)
 
 
+def _api(args: argparse.Namespace) -> dict:
+    from services.api_benchmark import benchmark_api
+
+    return benchmark_api(total_mb=args.upload_mb, clients=args.clients, seconds=args.seconds)
+
+
 # The workers/ modules load only when their benchmark runs: some import JAX.
 BENCHES: dict[str, Callable[[argparse.Namespace], dict]] = {
     "field": _field,
@@ -61,6 +67,7 @@ BENCHES: dict[str, Callable[[argparse.Namespace], dict]] = {
     "simplify": _simplify,
     "raster": _raster,
     "viewer": _viewer,
+    "api": _api,
 }
 
 DESCRIPTION = """\
@@ -81,6 +88,10 @@ Run a benchmark and print its rows and ratios (one JSON object with --json).
   viewer  milliseconds per frame of the web viewer in headless Chromium (SwiftShader without
           a GPU) at --size: SG shader without and with TAA against the same mesh drawn with
           its vertex colour only; the sample as a 530k-face BakedSDF asset and any --scene.
+  api     the REST API (`kiln serve` in its own process) over loopback: a --upload-mb photo
+          set uploaded in chunks against a plain file copy of the same bytes, the API's peak
+          RSS meanwhile, and p50 / p99 latency of job status at --clients concurrent clients
+          for --seconds against /healthz under the same load.
 """
 
 
@@ -123,6 +134,9 @@ def add_parser(subparsers) -> None:
     )
     parser.add_argument("--size", default="1280x720", help="viewer: canvas size (1280x720)")
     parser.add_argument("--frames", type=int, default=60, help="viewer: frames per case (60)")
+    parser.add_argument("--upload-mb", type=int, default=500, help="api: photo set size (500)")
+    parser.add_argument("--clients", type=int, default=200, help="api: concurrent clients (200)")
+    parser.add_argument("--seconds", type=float, default=20.0, help="api: load duration (20 s)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     add_config_options(parser, default_preset="preview")
     parser.set_defaults(run=run)
