@@ -28,7 +28,7 @@ demo: $(STAMP)
 	$(BIN)/kiln demo
 
 test: $(STAMP) $(GLTF_VALIDATOR_STAMP) chromium
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest --durations=25
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
