@@ -71,11 +71,14 @@ class HashGridConfig(StrictModel):
     max_resolution: int = Field(2048, ge=2)
 
 
-class FieldConfig(StrictModel):
-    """BakedSDF's SDF field and its training (methods.md, "BakedSDF 1. Field")."""
+class TrainingConfig(StrictModel):
+    """What every field's training loop reads (pipeline/field_training.py): the schedule, the
+    batch, the optimiser, the ray range, checkpoints and progress."""
 
     steps: int = Field(25_000, ge=1, description="optimiser steps")
-    batch_rays: int = Field(4096, ge=8, description="rays per step, over all devices")
+    batch_rays: int = Field(
+        4096, ge=8, description="pixels per step, over all devices (each with its sub-rays)"
+    )
     lr_init: float = Field(1e-2, gt=0)
     lr_final: float = Field(1e-4, gt=0)
     warmup_steps: int = Field(500, ge=0)
@@ -85,6 +88,22 @@ class FieldConfig(StrictModel):
         gt=0,
         description="Adam's epsilon; 1e-15 as Instant-NGP, so rarely touched hash entries move",
     )
+    near: float = Field(0.05, gt=0, description="ray start, normalised units")
+    far: float = Field(1000.0, gt=0, description="ray end, normalised units")
+    checkpoint_every: int = Field(2000, ge=1)
+    log_every: int = Field(100, ge=1)
+    render_chunk: int = Field(4096, ge=64, description="rays per chunk when rendering images")
+
+    @model_validator(mode="after")
+    def _range_is_ordered(self) -> TrainingConfig:
+        if self.near >= self.far:
+            raise ValueError(f"near ({self.near}) must be less than far ({self.far})")
+        return self
+
+
+class FieldConfig(TrainingConfig):
+    """BakedSDF's SDF field and its training (methods.md, "BakedSDF 1. Field")."""
+
     grid: HashGridConfig = HashGridConfig()
     proposal_grid: HashGridConfig = HashGridConfig(
         levels=8, log2_table_size=16, features=2, min_resolution=16, max_resolution=256
@@ -111,11 +130,6 @@ class FieldConfig(StrictModel):
         1024, ge=0, description="random points per step for the eikonal loss"
     )
     interlevel_weight: float = Field(1.0, ge=0)
-    near: float = Field(0.05, gt=0, description="ray start, normalised units")
-    far: float = Field(1000.0, gt=0, description="ray end, normalised units")
-    checkpoint_every: int = Field(2000, ge=1)
-    log_every: int = Field(100, ge=1)
-    render_chunk: int = Field(4096, ge=64, description="rays per chunk when rendering images")
 
     @model_validator(mode="after")
     def _levels_agree(self) -> FieldConfig:
@@ -124,8 +138,79 @@ class FieldConfig(StrictModel):
                 f"beta_1 needs one value per proposal level plus one for the field: "
                 f"{len(self.proposal_samples) + 1}, got {len(self.beta_1)}"
             )
-        if self.near >= self.far:
-            raise ValueError(f"near ({self.near}) must be less than far ({self.far})")
+        return self
+
+
+class ProposalConfig(TrainingConfig):
+    """BOG's first stage: a Zip-NeRF-style density field trained to convergence, whose proposal
+    levels then place the opacity field's samples (methods.md, "Binary Opacity Grids 1")."""
+
+    grid: HashGridConfig = HashGridConfig()
+    proposal_grid: HashGridConfig = HashGridConfig(
+        levels=8, log2_table_size=16, features=2, min_resolution=16, max_resolution=256
+    )
+    hidden: int = Field(64, ge=8, description="width of the density MLP")
+    depth: int = Field(2, ge=1, description="hidden layers of the density MLP")
+    bottleneck: int = Field(15, ge=1, description="feature fed to the colour MLP")
+    proposal_samples: tuple[int, ...] = Field(
+        (64, 32), min_length=1, description="bins per proposal level"
+    )
+    final_samples: int = Field(32, ge=2)
+    blur_radii: tuple[float, ...] = Field(
+        (0.03, 0.003),
+        min_length=1,
+        description="Zip-NeRF's proposal-loss box half-widths in s, one per proposal level",
+    )
+    interlevel_weight: float = Field(1.0, ge=0)
+
+    @model_validator(mode="after")
+    def _radii_agree(self) -> ProposalConfig:
+        if len(self.blur_radii) != len(self.proposal_samples):
+            raise ValueError(
+                f"blur_radii needs one value per proposal level: "
+                f"{len(self.proposal_samples)}, got {len(self.blur_radii)}"
+            )
+        return self
+
+
+class OpacityFieldConfig(TrainingConfig):
+    """BOG's opacity grid and its training (methods.md, "Binary Opacity Grids 1-3").
+
+    `batch_rays` counts pixels; each is rendered as `subrays` sub-rays.
+    """
+
+    resolution: int = Field(
+        2048, ge=16, le=16384, description="voxels per axis of the grid over [-2, 2]^3 (paper 8192)"
+    )
+    grid: HashGridConfig = HashGridConfig()
+    hidden: int = Field(64, ge=8, description="width of the opacity MLP")
+    depth: int = Field(2, ge=1, description="hidden layers of the opacity MLP")
+    bottleneck: int = Field(15, ge=1, description="feature fed to the colour MLP")
+    intervals: int = Field(
+        32, ge=2, description="intervals the frozen proposal levels hand over per sub-ray"
+    )
+    voxels_per_interval: int = Field(
+        4, ge=1, le=32, description="voxels traversed exactly inside each interval"
+    )
+    distortion_weight: float = Field(
+        0.01, ge=0, description="mip-NeRF 360's distortion loss (compacts weight along rays)"
+    )
+    subrays: int = Field(16, ge=1, description="training sub-rays per pixel, a square number")
+    eval_subrays: int = Field(16, ge=1, description="sub-rays per pixel of held-out renders")
+    entropy_weight: float = Field(0.1, ge=0, description="weight of the mean binary entropy")
+    entropy_start: float = Field(
+        0.25, ge=0, le=1, description="training fraction before the entropy loss starts"
+    )
+    entropy_ramp: float = Field(
+        0.25, ge=0, le=1, description="training fraction over which its weight rises to full"
+    )
+
+    @model_validator(mode="after")
+    def _square_subrays(self) -> OpacityFieldConfig:
+        for name in ("subrays", "eval_subrays"):
+            count = getattr(self, name)
+            if round(count**0.5) ** 2 != count:
+                raise ValueError(f"{name} must be a square number (4 x 4 = 16), got {count}")
         return self
 
 
@@ -194,6 +279,8 @@ class ReconstructionConfig(StrictModel):
     poses: PosesConfig = PosesConfig()
     data: DataConfig = DataConfig()
     field: FieldConfig = FieldConfig()
+    proposal: ProposalConfig = ProposalConfig()
+    opacity_field: OpacityFieldConfig = OpacityFieldConfig()
     mesh: MeshConfig = MeshConfig()
     simplify: SimplifyConfig = SimplifyConfig()
     appearance: AppearanceConfig = AppearanceConfig()
@@ -217,6 +304,27 @@ PRESETS: dict[str, dict[str, Any]] = {
             "eikonal_points": 256,
             "log_every": 50,
         },
+        "proposal": {
+            "steps": 300,
+            "batch_rays": 512,
+            "warmup_steps": 20,
+            "grid": {"levels": 4, "log2_table_size": 14, "features": 4, "max_resolution": 128},
+            "proposal_grid": {"levels": 4, "log2_table_size": 12, "max_resolution": 64},
+            "proposal_samples": (24,),
+            "final_samples": 12,
+            "blur_radii": (0.03,),
+            "log_every": 50,
+        },
+        "opacity_field": {
+            "steps": 300,
+            "batch_rays": 64,
+            "warmup_steps": 20,
+            "resolution": 128,
+            "grid": {"levels": 4, "log2_table_size": 14, "features": 4, "max_resolution": 128},
+            "intervals": 16,
+            "eval_subrays": 4,
+            "log_every": 50,
+        },
         "mesh": {"resolution": 128, "block_cells": 32, "visibility_stride": 2},
         "appearance": {"steps": 300, "batch_pixels": 4096, "log_every": 50},
     },
@@ -234,6 +342,24 @@ PRESETS: dict[str, dict[str, Any]] = {
             "final_samples": 32,
             "beta_1": (0.01, 0.003),
         },
+        "proposal": {
+            "steps": 2000,
+            "batch_rays": 1024,
+            "warmup_steps": 100,
+            "grid": {"levels": 8, "log2_table_size": 17, "features": 4, "max_resolution": 512},
+            "proposal_grid": {"levels": 6, "log2_table_size": 15, "max_resolution": 128},
+            "proposal_samples": (64,),
+            "final_samples": 32,
+            "blur_radii": (0.03,),
+        },
+        "opacity_field": {
+            "steps": 2000,
+            "batch_rays": 256,
+            "warmup_steps": 100,
+            "resolution": 512,
+            "grid": {"levels": 8, "log2_table_size": 17, "features": 4, "max_resolution": 512},
+            "eval_subrays": 4,
+        },
         "mesh": {"resolution": 512, "visibility_stride": 2},
         "appearance": {"steps": 3000, "batch_pixels": 8192},
     },
@@ -241,6 +367,16 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
         "ingest": {"max_image_size": 1920},
         "poses": {"max_num_features": 16384},
+        # Zip-NeRF's and BOG's hash grids: 2^21 entries, N_max 8192; BOG's R = 8192.
+        "proposal": {
+            "grid": {"log2_table_size": 21, "max_resolution": 8192},
+            "proposal_samples": (64, 64),
+        },
+        "opacity_field": {
+            "resolution": 8192,
+            "grid": {"log2_table_size": 21, "max_resolution": 8192},
+            "intervals": 64,
+        },
         "mesh": {"resolution": 2048},
         "appearance": {"steps": 150_000, "lr_init": 1e-3, "lr_final": 1e-5},
     },

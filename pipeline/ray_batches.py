@@ -3,7 +3,9 @@
 `PixelSet` keeps the pixels compact (uint8 colour, camera index, integer pixel corner) and the
 cameras as arrays; rays are generated inside the jitted step with the one ray generator
 (rays.pixel_rays) at a uniformly jittered position inside the pixel, so the field is trained on
-the pixel's box-filtered colour.
+the pixel's box-filtered colour. BOG's supersampling (`sample_supersampled_batch`) instead
+casts S sub-rays per pixel, one uniformly jittered inside each cell of a sqrt(S) x sqrt(S)
+grid over the pixel's footprint (rays.jittered_offsets), and trains their mean colour.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pipeline.cameras import Camera
-from pipeline.rays import pixel_rays, stack_cameras
+from pipeline.rays import jittered_offsets, pixel_rays, stack_cameras
 
 
 class PixelSet(NamedTuple):
@@ -30,7 +32,8 @@ class PixelSet(NamedTuple):
 
 
 class RayBatch(NamedTuple):
-    """origins, unit directions and target colours, each [R, 3] float32."""
+    """origins, unit directions [R, 3] (or [R, S, 3]: S sub-rays per pixel) and target colours
+    [R, 3], float32."""
 
     origins: jax.Array
     dirs: jax.Array
@@ -63,4 +66,19 @@ def sample_batch(key, pixels: PixelSet, count: int) -> RayBatch:
     cam = pixels.camera[index]
     uv = pixels.corner[index].astype(jnp.float32) + jax.random.uniform(k_jitter, (count, 2))
     origins, dirs = pixel_rays(pixels.intrinsics[cam], pixels.c2w[cam], uv, xp=jnp)
+    return RayBatch(origins, dirs, pixels.rgb[index].astype(jnp.float32) / 255.0)
+
+
+def sample_supersampled_batch(key, pixels: PixelSet, count: int, subrays: int) -> RayBatch:
+    """`count` pixels drawn uniformly with replacement, each as `subrays` sub-rays: origins and
+    dirs [count, subrays, 3], one ray jittered inside each of the sqrt(S) x sqrt(S) strata of
+    the pixel's footprint; rgb [count, 3] is the pixel's colour (the sub-rays' mean target)."""
+    k_index, k_jitter = jax.random.split(key)
+    index = jax.random.randint(k_index, (count,), 0, pixels.rgb.shape[0])
+    cam = pixels.camera[index]
+    offsets = jittered_offsets(k_jitter, (count,), subrays)
+    uv = pixels.corner[index].astype(jnp.float32)[:, None, :] + offsets
+    origins, dirs = pixel_rays(
+        pixels.intrinsics[cam][:, None], pixels.c2w[cam][:, None], uv, xp=jnp
+    )
     return RayBatch(origins, dirs, pixels.rgb[index].astype(jnp.float32) / 255.0)

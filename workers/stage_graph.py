@@ -18,7 +18,9 @@ from workers.stages import (
     grid,
     ingest,
     mesh,
+    opacity_field,
     poses,
+    proposal,
     simplify,
 )
 from workers.stages.base import Stage
@@ -82,9 +84,26 @@ METHODS: dict[str, tuple[Stage, ...]] = {
     "bog": (
         _INGEST,
         _POSES,
-        Stage("proposal", None, needs=("ingest", "poses")),
-        Stage("field", None, needs=("proposal",), gpus=True),
-        Stage("grid", None, needs=("field",)),
+        # The Zip-NeRF-style density field whose proposal levels the opacity grid samples with.
+        Stage(
+            "proposal",
+            proposal.run,
+            needs=("ingest", "poses"),
+            config_sections=("data", "proposal", "seed"),
+            cpus=None,
+            gpus=True,
+        ),
+        # The opacity grid, in the same `field/` folder BakedSDF's field uses (a job has one
+        # method); `method` is among its sections so a method change re-runs it.
+        Stage(
+            "field",
+            opacity_field.run,
+            needs=("proposal", "ingest", "poses"),
+            config_sections=("method", "data", "proposal", "opacity_field", "seed"),
+            cpus=None,
+            gpus=True,
+        ),
+        Stage("grid", None, needs=("field",)),  # volumetric fusion (BOG 4): not a stage yet
         Stage("mesh", None, needs=("grid",)),
         *_later_stages(None),  # BOG's triplane + voxel appearance: not built yet
     ),

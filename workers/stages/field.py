@@ -8,7 +8,8 @@ a re-run after a lost worker resumes from the last one). Writes:
                        transform, the train and held-out image names
   field/heldout/*.png  renders of the held-out views
 Figures: steps, resumed_from, train_psnr (dB, last reporting window's batch), heldout_psnr (dB,
-mean over the held-out views; null without a held-out split), per-view PSNR, rays_per_s.
+mean over the held-out views; null without a held-out split), per-view PSNR, rays_per_s, and
+the training curve (`curve`: step, loss and batch PSNR in dB at each report of this run).
 
 Masked or unbounded: a dataset whose images have an alpha channel (NeRF-synthetic) is a masked
 object on `data.background`; anything else (photos) is an unbounded scene with no background
@@ -73,13 +74,13 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
         config.field,
         background,
         seed=config.seed,
-        progress=lambda report: progress(TRAIN_SHARE * report.step / report.steps, _say(report)),
+        progress=lambda report: progress(TRAIN_SHARE * report.step / report.steps, say(report)),
         checkpoints=StoreCheckpoints(store, job_key(job_id, f"{FOLDER}/{SCRATCH}")),
     )
     store.put_bytes(
         job_key(job_id, f"{FOLDER}/params.npz"), to_bytes(result.params, config.field.steps)
     )
-    store.put_json(job_key(job_id, f"{FOLDER}/field.json"), _description(dataset, background))
+    store.put_json(job_key(job_id, f"{FOLDER}/field.json"), describe(dataset, background))
     heldout = _render_heldout(store, job_id, config, dataset, result, progress)
     history = result.history
     return {
@@ -92,6 +93,11 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
         "heldout_psnr_per_view": heldout,
         "rays_per_s": float(np.mean([h.rays_per_s for h in history])) if history else None,
         "background": None if background is None else config.data.background,
+        "curve": {  # every `field.log_every` steps of this run (the dashboard draws it)
+            "step": [h.step for h in history],
+            "loss": [float(h.loss) for h in history],
+            "psnr": [float(h.psnr) for h in history],
+        },
     }
 
 
@@ -121,14 +127,14 @@ def _has_alpha(paths) -> bool:
     return False
 
 
-def _say(report: TrainProgress) -> str:
+def say(report: TrainProgress) -> str:
     return (
         f"step {report.step}/{report.steps}  loss {report.loss:.4f}  "
         f"psnr {report.psnr:.1f} dB  {report.rays_per_s:,.0f} rays/s"
     )
 
 
-def _description(dataset: Dataset, background) -> dict:
+def describe(dataset: Dataset, background) -> dict:
     return {
         "background": None if background is None else list(background),
         "transform": dataset.transform.to_dict(),
@@ -139,15 +145,27 @@ def _description(dataset: Dataset, background) -> dict:
 
 def _render_heldout(store, job_id, config, dataset: Dataset, result, progress) -> dict[str, float]:
     """PSNR (dB) per held-out view; renders go to `field/heldout/<flattened name>.png`."""
+
+    def render(camera):
+        return render_image(result.params, result.specs, config.field, camera)
+
+    return render_heldout(store, job_id, FOLDER, dataset, render, progress)
+
+
+def render_heldout(
+    store, job_id: str, folder: str, dataset: Dataset, render, progress, share=TRAIN_SHARE
+) -> dict[str, float]:
+    """PSNR (dB) per held-out view of `render(camera) -> {"rgb": [H, W, 3], ...}`; the renders
+    go to `<folder>/heldout/<flattened name>.png`, progress from `share` to 1."""
     scores = {}
     for done, index in enumerate(dataset.test, start=1):
-        rendered = render_image(result.params, result.specs, config.field, dataset.cameras[index])
+        rendered = render(dataset.cameras[index])
         name = dataset.names[index]
         scores[name] = psnr(rendered["rgb"], dataset.images[index])
         store.put_bytes(
-            job_key(job_id, f"{FOLDER}/heldout/{flat_stem(name)}.png"), png_bytes(rendered["rgb"])
+            job_key(job_id, f"{folder}/heldout/{flat_stem(name)}.png"), png_bytes(rendered["rgb"])
         )
-        fraction = TRAIN_SHARE + (1 - TRAIN_SHARE) * done / len(dataset.test)
+        fraction = share + (1 - share) * done / len(dataset.test)
         progress(fraction, f"held-out view {done}/{len(dataset.test)}: {scores[name]:.2f} dB")
     return scores
 

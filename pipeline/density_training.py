@@ -1,0 +1,114 @@
+"""Training Zip-NeRF's density field (BOG's proposal stage) in the shared loop.
+
+Loss: photometric L2 + `interlevel_weight` * Zip-NeRF's anti-aliased proposal loss (each
+proposal level's histogram blurred by a box of half-width `blur_radii[k]` in s, resampled onto
+the final bins, must cover the final weights; stepfun.antialiased_interlevel_loss, stop-gradient
+on the final histogram). The proposal levels are what BOG keeps: opacity_rendering.py samples
+its voxels inside the intervals they hand over.
+
+Not Zip-NeRF in full: no multisampled (spiral) anti-aliased hash features, no distortion loss;
+the proposal sampling, annealing, blurred interlevel loss and hash-grid density are its.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from pipeline import field_training, stepfun
+from pipeline.checkpoints import CheckpointSink
+from pipeline.config import ProposalConfig
+from pipeline.density_field import DensityFieldSpec, init_density_field
+from pipeline.density_rendering import DensitySpecs, render_density_rays
+from pipeline.field_training import TrainProgress, TrainResult, grid_spec
+from pipeline.proposal_sampling import proposal_anneal
+from pipeline.ray_batches import PixelSet, RayBatch
+from pipeline.sdf_rendering import RenderSpec
+
+
+def build_density_specs(
+    config: ProposalConfig, background: tuple[float, float, float] | None
+) -> DensitySpecs:
+    main = DensityFieldSpec(grid_spec(config.grid), config.hidden, config.depth, config.bottleneck)
+    proposal = DensityFieldSpec(grid_spec(config.proposal_grid), hidden=32, depth=1, colour=False)
+    render = RenderSpec(
+        config.near, config.far, tuple(config.proposal_samples), config.final_samples, background
+    )
+    return DensitySpecs(main, (proposal,) * len(config.proposal_samples), render)
+
+
+def init_density_params(key, specs: DensitySpecs) -> dict:
+    keys = jax.random.split(key, 1 + len(specs.proposals))
+    return {
+        "field": init_density_field(keys[0], specs.field),
+        "proposals": [
+            init_density_field(k, s) for k, s in zip(keys[1:], specs.proposals, strict=True)
+        ],
+    }
+
+
+@dataclass(frozen=True)
+class DensityModel:
+    """Zip-NeRF's density field as a `field_training.FieldModel`."""
+
+    specs: DensitySpecs
+    config: ProposalConfig
+    subrays: int = 1
+
+    def init_params(self, key) -> dict:
+        return init_density_params(key, self.specs)
+
+    def loss(self, params, frozen, batch: RayBatch, key, progress):
+        del frozen
+        out = render_density_rays(
+            params, self.specs, batch.origins, batch.dirs, key, anneal=proposal_anneal(progress)
+        )
+        mse = jnp.mean((out["rgb"] - batch.rgb) ** 2)
+        interlevel = stepfun.antialiased_interlevel_loss(
+            out["s_final"], out["w_final"], out["s_props"], out["w_props"], self.config.blur_radii
+        )
+        loss = mse + self.config.interlevel_weight * interlevel
+        return loss, {"mse": mse, "interlevel": interlevel}
+
+    def render(self, params, frozen, origins, dirs) -> dict:
+        del frozen
+        out = render_density_rays(params, self.specs, origins, dirs)
+        return {k: out[k] for k in ("rgb", "depth", "acc")}
+
+    def schedule(self, progress) -> dict:
+        return {"anneal": proposal_anneal(progress)}
+
+
+def train_density_field(
+    pixels: PixelSet,
+    config: ProposalConfig,
+    background: tuple[float, float, float] | None,
+    *,
+    seed: int = 0,
+    progress: Callable[[TrainProgress], None] | None = None,
+    checkpoints: CheckpointSink | None = None,
+    stop_after: int | None = None,
+    mesh=None,
+) -> TrainResult:
+    """Train the density field and its proposal levels (field_training.train_field)."""
+    return field_training.train_field(
+        DensityModel(build_density_specs(config, background), config),
+        pixels,
+        config,
+        seed=seed,
+        progress=progress,
+        checkpoints=checkpoints,
+        stop_after=stop_after,
+        mesh=mesh,
+    )
+
+
+def render_density_image(params, specs: DensitySpecs, config: ProposalConfig, camera) -> dict:
+    """rgb, depth, acc of one camera as [H, W, ...]."""
+    model = DensityModel(specs, config)
+    return field_training.render_image(
+        lambda o, d: model.render(params, {}, o, d), camera, config.render_chunk
+    )

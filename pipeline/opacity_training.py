@@ -1,0 +1,145 @@
+"""Training BOG's opacity grid in the shared loop: supersampled pixels, L2 + entropy loss.
+
+Each training pixel is `subrays` sub-rays stratified over its footprint (ray_batches.
+sample_supersampled_batch; BOG's 16 = 4 x 4), the pixel's colour the mean of theirs
+(methods.md, "Binary Opacity Grids 3"). Loss: `mean (pixel - target)^2 + w_ent(t) *
+mean_k H(alpha_k)` over every voxel the sub-rays composite (entropy_loss.py, `w_ent` its
+warm-up schedule). Zip-NeRF's proposal levels (density_training.py) are frozen: the state
+carries them in `frozen` and no gradient reaches them (opacity_rendering.py says why).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from pipeline import field_training
+from pipeline.checkpoints import CheckpointSink
+from pipeline.config import OpacityFieldConfig, ProposalConfig
+from pipeline.density_training import build_density_specs
+from pipeline.distortion_loss import distortion_loss
+from pipeline.entropy_loss import entropy_loss, entropy_weight
+from pipeline.field_training import TrainProgress, TrainResult, grid_spec
+from pipeline.opacity_field import OpacityFieldSpec, init_opacity_field
+from pipeline.opacity_rendering import OpacitySpecs, render_opacity_rays
+from pipeline.ray_batches import PixelSet, RayBatch
+from pipeline.ray_spacing import t_to_s
+
+
+def build_opacity_specs(
+    config: OpacityFieldConfig,
+    proposal: ProposalConfig,
+    background: tuple[float, float, float] | None,
+) -> OpacitySpecs:
+    field = OpacityFieldSpec(
+        grid_spec(config.grid), config.resolution, config.hidden, config.depth, config.bottleneck
+    )
+    # The ray range is the opacity grid's; the proposal levels are those the proposal trained.
+    proposal_specs = build_density_specs(
+        proposal.model_copy(update={"near": config.near, "far": config.far}), background
+    )
+    return OpacitySpecs(field, proposal_specs, config.intervals, config.voxels_per_interval)
+
+
+@dataclass(frozen=True)
+class OpacityModel:
+    """BOG's opacity grid as a `field_training.FieldModel`; `frozen` = {"proposals": [...]}."""
+
+    specs: OpacitySpecs
+    config: OpacityFieldConfig
+    subrays: int = 16
+
+    def init_params(self, key) -> dict:
+        return init_opacity_field(key, self.specs.field)
+
+    def loss(self, params, frozen, batch: RayBatch, key, progress):
+        pixels = batch.rgb.shape[0]
+        out = render_opacity_rays(
+            params,
+            frozen,
+            self.specs,
+            batch.origins.reshape(-1, 3),
+            batch.dirs.reshape(-1, 3),
+            key,
+        )
+        rgb = out["rgb"].reshape(pixels, -1, 3).mean(axis=1)  # the pixel: mean of its sub-rays
+        mse = jnp.mean((rgb - batch.rgb) ** 2)
+        entropy = entropy_loss(out["alpha"], out["valid"])
+        render = self.specs.proposal.render
+        s_edges = t_to_s(out["t_edges"], render.near, render.far)
+        distortion = jnp.mean(distortion_loss(s_edges, out["weights"]))
+        weight = self.schedule(progress)["entropy_weight"]
+        undecided = jnp.sum(out["undecided"]) / jnp.maximum(jnp.sum(out["acc"]), 1e-9)
+        loss = mse + weight * entropy + self.config.distortion_weight * distortion
+        return loss, {
+            "mse": mse,
+            "entropy": entropy,
+            "distortion": distortion,
+            "undecided_share": jax.lax.stop_gradient(undecided),
+        }
+
+    def render(self, params, frozen, origins, dirs) -> dict:
+        out = render_opacity_rays(params, frozen, self.specs, origins, dirs)
+        return {k: out[k] for k in ("rgb", "depth", "acc", "surface", "undecided")}
+
+    def schedule(self, progress) -> dict:
+        config = self.config
+        return {
+            "entropy_weight": entropy_weight(
+                progress, config.entropy_weight, config.entropy_start, config.entropy_ramp
+            )
+        }
+
+
+def opacity_model(
+    config: OpacityFieldConfig,
+    proposal: ProposalConfig,
+    background: tuple[float, float, float] | None,
+) -> OpacityModel:
+    return OpacityModel(build_opacity_specs(config, proposal, background), config, config.subrays)
+
+
+def train_opacity_field(
+    pixels: PixelSet,
+    config: OpacityFieldConfig,
+    proposal: ProposalConfig,
+    proposal_params: dict,
+    background: tuple[float, float, float] | None,
+    *,
+    seed: int = 0,
+    progress: Callable[[TrainProgress], None] | None = None,
+    checkpoints: CheckpointSink | None = None,
+    stop_after: int | None = None,
+    mesh=None,
+) -> TrainResult:
+    """Train the grid on `pixels` behind the trained proposal's frozen proposal levels
+    (`proposal_params` is density_training's {"field", "proposals"})."""
+    return field_training.train_field(
+        opacity_model(config, proposal, background),
+        pixels,
+        config,
+        frozen={"proposals": proposal_params["proposals"]},
+        seed=seed,
+        progress=progress,
+        checkpoints=checkpoints,
+        stop_after=stop_after,
+        mesh=mesh,
+    )
+
+
+def render_opacity_image(
+    params, proposal_params, specs: OpacitySpecs, config: OpacityFieldConfig, camera, subrays=None
+) -> dict:
+    """rgb, depth, acc, surface, undecided of one camera as [H, W, ...], each pixel the mean
+    of `subrays` (default `config.eval_subrays`) sub-rays over its footprint."""
+    model = OpacityModel(specs, config, config.subrays)
+    frozen = {"proposals": proposal_params["proposals"]}
+    return field_training.render_image(
+        lambda o, d: model.render(params, frozen, o, d),
+        camera,
+        config.render_chunk,
+        config.eval_subrays if subrays is None else subrays,
+    )

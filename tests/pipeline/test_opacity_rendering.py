@@ -1,0 +1,115 @@
+"""Rendering the opacity grid: compositing against a Python loop over the voxels a ray meets,
+opacities constant per voxel, frozen proposals receive no gradient."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from pipeline.contraction import contract
+from pipeline.density_field import DensityFieldSpec, init_density_field
+from pipeline.density_rendering import DensitySpecs
+from pipeline.hash_encoding import HashGridSpec
+from pipeline.opacity_field import OpacityFieldSpec, init_opacity_field, voxel_opacity
+from pipeline.opacity_rendering import (
+    UNDECIDED,
+    OpacitySpecs,
+    proposal_intervals,
+    render_opacity_rays,
+)
+from pipeline.sdf_rendering import RenderSpec
+from pipeline.view_colour import view_colour
+from pipeline.voxel_traversal import traverse_intervals
+
+GRID = HashGridSpec(levels=3, log2_table_size=10, features=2, min_resolution=4, max_resolution=32)
+BACKGROUND = (0.2, 0.5, 0.9)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    proposal = DensityFieldSpec(GRID, hidden=16, depth=1, colour=False)
+    specs = OpacitySpecs(
+        OpacityFieldSpec(GRID, resolution=32, hidden=16, depth=1, bottleneck=4, colour_hidden=8),
+        DensitySpecs(
+            DensityFieldSpec(GRID), (proposal,), RenderSpec(0.1, 4.0, (16,), 8, BACKGROUND)
+        ),
+        intervals=8,
+        voxels_per_interval=4,
+    )
+    k1, k2 = jax.random.split(jax.random.PRNGKey(0))
+    params = init_opacity_field(k1, specs.field)
+    # Large random tables and a large output layer give opacities spread over (0, 1).
+    params["grid"] = jax.random.uniform(k2, params["grid"].shape, minval=-3.0, maxval=3.0)
+    last = params["opacity"][-1]
+    last["w"] = last["w"] * 3000.0  # the output layer starts near zero: scale it up
+    frozen = {"proposals": [init_density_field(jax.random.PRNGKey(1), proposal)]}
+    rng = np.random.default_rng(0)
+    origins = rng.normal(size=(24, 3)) * 0.2 + np.array([0.0, -2.0, 0.0])
+    dirs = rng.normal(size=(24, 3)) * 0.2 + np.array([0.0, 1.0, 0.0])
+    dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+    return specs, params, frozen, jnp.asarray(origins, jnp.float32), jnp.asarray(dirs, jnp.float32)
+
+
+def test_compositing_matches_a_loop_over_the_voxels(scene):
+    specs, params, frozen, origins, dirs = scene
+    out = render_opacity_rays(params, frozen, specs, origins, dirs)
+    t = proposal_intervals(frozen, specs, origins, dirs)
+    z = contract(origins[:, None] + t[..., None] * dirs[:, None], xp=jnp)
+    traversal = traverse_intervals(z, t, specs.field.resolution, specs.voxels_per_interval)
+    # Every voxel's values straight from the field (one batched call), composited in a loop.
+    all_alpha, feature = voxel_opacity(params, specs.field, traversal.voxel)
+    all_rgb = view_colour(
+        params["colour"],
+        feature,
+        jnp.broadcast_to(dirs[:, None], (*all_alpha.shape, 3)),
+        specs.field.sh_degree,
+    )
+    all_alpha, all_rgb = np.asarray(all_alpha), np.asarray(all_rgb)
+    alphas = []
+    for ray in range(origins.shape[0]):
+        colour, transmittance, undecided, surface = np.zeros(3), 1.0, 0.0, np.inf
+        edges = np.asarray(traversal.t_edges[ray])
+        for k in np.flatnonzero(np.asarray(traversal.valid[ray])):
+            alpha, rgb = float(all_alpha[ray, k]), all_rgb[ray, k]
+            alphas.append(alpha)
+            colour += transmittance * alpha * rgb
+            if UNDECIDED[0] < alpha < UNDECIDED[1]:
+                undecided += transmittance * alpha
+            if alpha > 0.5 and surface == np.inf:
+                surface = 0.5 * (edges[k] + edges[k + 1])
+            transmittance *= 1.0 - alpha
+        colour += transmittance * np.asarray(BACKGROUND)
+        np.testing.assert_allclose(np.asarray(out["rgb"][ray]), colour, atol=2e-5)
+        np.testing.assert_allclose(float(out["acc"][ray]), 1 - transmittance, atol=2e-5)
+        np.testing.assert_allclose(float(out["undecided"][ray]), undecided, atol=2e-5)
+        np.testing.assert_allclose(float(out["surface"][ray]), surface, rtol=1e-5)
+    # The scene is a real test: opacities both near 0, near 1 and in between.
+    alphas = np.array(alphas)
+    assert (alphas < 0.05).any() and (alphas > 0.95).any()
+    assert ((alphas > 0.2) & (alphas < 0.8)).any()
+
+
+def test_opacity_is_constant_inside_a_voxel(scene):
+    specs, params, _, _, _ = scene
+    h = 4.0 / specs.field.resolution
+    voxel = jnp.array([[3, 17, 20], [16, 16, 16]])
+    alpha, feature = voxel_opacity(params, specs.field, voxel)
+    # The same voxels reached from points anywhere inside them.
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        z = -2.0 + (np.asarray(voxel) + rng.uniform(0.01, 0.99, (2, 3))) * h
+        index = jnp.floor((jnp.asarray(z) + 2.0) / h).astype(jnp.int32)
+        again, _ = voxel_opacity(params, specs.field, index)
+        np.testing.assert_array_equal(np.asarray(again), np.asarray(alpha))
+
+
+def test_frozen_proposals_get_no_gradient_and_the_grid_does(scene):
+    specs, params, frozen, origins, dirs = scene
+
+    def loss(p, f):
+        return jnp.mean(render_opacity_rays(p, f, specs, origins, dirs)["rgb"])
+
+    grad_params, grad_frozen = jax.grad(loss, argnums=(0, 1))(params, frozen)
+    assert all(not np.any(np.asarray(g)) for g in jax.tree_util.tree_leaves(grad_frozen))
+    assert np.any(np.asarray(grad_params["grid"]))
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree_util.tree_leaves(grad_params))
