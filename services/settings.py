@@ -4,7 +4,8 @@ Embedded defaults need no set-up: `KILN_DATA_DIR` (./kiln-data) holds the SQLite
 and the directory artifact store, and jobs run on a local Ray. A deployment points
 `KILN_DATABASE_URL` at PostgreSQL, `KILN_STORE_URL` at S3 (`s3://bucket/prefix`, with the
 usual AWS variables and `KILN_S3_ENDPOINT_URL`) and `KILN_RAY_ADDRESS` at a cluster.
-Outside `KILN_ENVIRONMENT=development` the embedded database and store are refused.
+Outside `KILN_ENVIRONMENT=development` the embedded database and store are refused, and a
+viewer-link secret (`KILN_VIEWER_SECRET`, shared by every replica) is required.
 """
 
 from __future__ import annotations
@@ -37,10 +38,18 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _no_embedded_defaults_in_production(self) -> Settings:
-        if self.environment == "production" and not (self.database_url and self.store_url):
+        if self.environment != "production":
+            return self
+        if not (self.database_url and self.store_url):
             raise ValueError(
                 "KILN_ENVIRONMENT=production needs KILN_DATABASE_URL and KILN_STORE_URL "
                 "(the embedded SQLite database and directory store are for development)"
+            )
+        if not self.viewer_secret:
+            raise ValueError(
+                "KILN_ENVIRONMENT=production needs KILN_VIEWER_SECRET (one value for every API "
+                "replica: a secret each replica made for itself would not open the others' "
+                "viewer links)"
             )
         return self
 

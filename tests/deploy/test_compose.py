@@ -155,6 +155,14 @@ def test_production_without_a_database_is_refused(services, monkeypatch):
         settings_from(environment, monkeypatch)
 
 
+def test_production_without_a_viewer_secret_is_refused(services, monkeypatch):
+    """Replicas that each made their own secret would not open each other's viewer links."""
+    environment = service_environment(services["api"])
+    environment.pop("KILN_VIEWER_SECRET")
+    with pytest.raises(ValidationError, match="KILN_VIEWER_SECRET"):
+        settings_from(environment, monkeypatch)
+
+
 def test_the_api_points_at_the_services_of_the_stack(services):
     api = service_environment(services["api"])
     database = urllib.parse.urlsplit(api["KILN_DATABASE_URL"])
