@@ -18,7 +18,14 @@ import trimesh
 from pipeline.baked_asset import BakedAsset
 from pipeline.cameras import Camera
 from pipeline.procedural_texture import material_table, run_chunked, surface_colour
-from pipeline.sample_scene import LIGHT_DIRECTION, MATERIALS, build_scene, orbit_cameras
+from pipeline.sample_scene import (
+    LIGHT_DIRECTION,
+    MATERIALS,
+    build_scene,
+    encode_srgb,
+    orbit_cameras,
+    vertex_normals,
+)
 from pipeline.spherical_gaussians import NEAR_LOBES, near_faces
 
 CLEAR = np.array([40, 44, 52], np.uint8)
@@ -41,7 +48,7 @@ def sample_asset(
         np.where(
             np.linalg.norm(normals, axis=1, keepdims=True) > 0,
             normals,
-            _face_normal_at_vertices(vertices, faces),
+            vertex_normals(vertices, faces, np.ones(len(faces), bool)),
         )
     )
     diffuse = _head_on_colour(vertices, normals, material, scene.texture_offsets)
@@ -76,17 +83,6 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
 
 
-def _face_normal_at_vertices(vertices, faces) -> np.ndarray:
-    """[V, 3] the (unnormalised) sum of the normals of the faces at each vertex."""
-    cross = np.cross(
-        vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]]
-    )
-    sums = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(sums, faces[:, k], cross)
-    return sums
-
-
 def _head_on_colour(vertices, normals, material, offsets) -> np.ndarray:
     """[V, 3] uint8: the procedural texture, lit, seen along the normal, in sRGB."""
     light = np.asarray(LIGHT_DIRECTION, np.float32)
@@ -99,7 +95,7 @@ def _head_on_colour(vertices, normals, material, offsets) -> np.ndarray:
         material,
     ]
     linear = run_chunked(surface_colour, samples, table, light)
-    return np.round(255.0 * np.clip(linear, 0.0, 1.0) ** (1 / 2.2)).astype(np.uint8)
+    return encode_srgb(linear)
 
 
 def _lobe_codes(normals: np.ndarray, rng: np.random.Generator) -> dict:

@@ -16,7 +16,7 @@ agrees. The background is a sky that depends on the ray direction only. Textures
 live in `pipeline.procedural_texture`; this module picks the materials (`MATERIALS`), casts the
 rays and shadow rays, and writes the files. Each pixel averages `supersample**2` stratified
 sub-rays in linear light, which makes sub-pixel wires partly visible instead of aliased. Colours
-are linear RGB in [0, 1] until `_encode` turns them into sRGB bytes.
+are linear RGB in [0, 1] until `encode_srgb` turns them into sRGB bytes.
 """
 
 from __future__ import annotations
@@ -233,7 +233,7 @@ def _assemble(pieces: list[_Piece], offsets: np.ndarray, seed: int) -> SampleSce
         mesh = piece.mesh
         vertices.append(mesh.vertices)
         faces.append(mesh.faces + base)
-        normals.append(_vertex_normals(mesh.vertices, mesh.faces, piece.smooth))
+        normals.append(vertex_normals(mesh.vertices, mesh.faces, piece.smooth))
         stop = start + len(mesh.faces)
         parts.append(ScenePart(piece.name, piece.material, piece.thin, piece.radius, start, stop))
         base, start = base + len(mesh.vertices), stop
@@ -256,7 +256,7 @@ def _assemble(pieces: list[_Piece], offsets: np.ndarray, seed: int) -> SampleSce
     )
 
 
-def _vertex_normals(vertices: np.ndarray, faces: np.ndarray, smooth: np.ndarray) -> np.ndarray:
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray, smooth: np.ndarray) -> np.ndarray:
     """[V, 3] area-weighted mean normal of the smooth faces at each vertex (0 where none)."""
     cross = np.cross(
         vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]]
@@ -319,7 +319,7 @@ def render_view(
         scene, caster, dirs[hit], hits.face_id[hit], hits.barycentric[hit]
     )
     pixels = np.einsum("nsc->nc", radiance.reshape(-1, subrays, 3)) / subrays
-    return _encode(pixels.reshape(camera.height, camera.width, 3))
+    return encode_srgb(pixels.reshape(camera.height, camera.width, 3))
 
 
 @jax.jit
@@ -371,7 +371,7 @@ def _surface_geometry(
     return jnp.concatenate([points, normals, origins, facing[None]]).T
 
 
-def _encode(linear: np.ndarray) -> np.ndarray:
+def encode_srgb(linear: np.ndarray) -> np.ndarray:
     """Linear RGB [..., 3] in [0, 1] -> sRGB uint8 (a plain 2.2 gamma)."""
     return np.round(255.0 * np.clip(linear, 0.0, 1.0) ** (1 / 2.2)).astype(np.uint8)
 
