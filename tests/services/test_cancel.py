@@ -67,7 +67,12 @@ def test_cancel_during_field_training_stops_all_of_the_jobs_work(tmp_path):
                 break
             time.sleep(0.2)
         gone_after = time.monotonic() - asked
-        final = client.get(f"/v1/jobs/{job['id']}", headers=auth(token)).json()
+        # The dispatcher records the end when it next reaps the driver (every POLL_S).
+        while time.monotonic() - asked < CANCEL_WITHIN_S + 5:
+            final = client.get(f"/v1/jobs/{job['id']}", headers=auth(token)).json()
+            if final["state"] != "running":
+                break
+            time.sleep(0.2)
     assert not alive, {p: kiln_processes().get(p) for p in alive}
     assert final["state"] == "cancelled", final
     print(f"all {len(started)} processes of the job gone {gone_after:.1f} s after the cancel")
