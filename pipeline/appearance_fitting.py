@@ -185,8 +185,22 @@ def fit_appearance(
     """Optimise `initial` logits (init_params) against every pixel for `config.steps` steps."""
     data = {name: jnp.asarray(getattr(pixels, name)) for name in Pixels.__annotations__}
     params = jax.tree_util.tree_map(jnp.asarray, initial)
-    state = init_lazy_adam(params)
     step_fn = _make_step(config, len(pixels))
+    return run_fit(step_fn, params, init_lazy_adam(params), data, config, seed, progress)
+
+
+def run_fit(
+    step_fn: Callable,
+    params: dict,
+    state,
+    data: dict,
+    config: AppearanceConfig,
+    seed: int,
+    progress: Callable[[FitProgress], None] | None,
+) -> FitResult:
+    """The fitting loop both appearance models share: `config.steps` calls of
+    `step_fn(params, state, data, key) -> (params, state, loss, mse)`, a report every
+    `config.log_every` steps; the result's params as numpy arrays."""
     root = jax.random.PRNGKey(seed)
     result = FitResult(params)
     start = window = time.perf_counter()

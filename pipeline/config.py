@@ -258,9 +258,48 @@ class SimplifyConfig(StrictModel):
     )
 
 
-class AppearanceConfig(StrictModel):
-    """Fitting the real-time appearance to the training photos (BakedSDF 3-4)."""
+class FusionConfig(StrictModel):
+    """BOG's volumetric fusion (BOG 4): each training view's surface depth from the opacity
+    grid (where a ray's accumulated opacity passes `surface_opacity`: on a binary grid, its
+    first opaque voxel), fused into a truncated signed distance
+    on an R^3 grid in contracted space (pipeline/volumetric_fusion.py), then marching cubes."""
 
+    resolution: int = Field(1024, ge=16, le=16384, description="grid points per axis in [-2, 2]^3")
+    block_cells: int = Field(8, ge=4, le=64, description="cells per sparse-storage block edge")
+    truncation_voxels: float = Field(3.0, gt=0.0, description="the truncation band, in voxels")
+    weighting: Literal["constant", "linear"] = Field(
+        "linear", description="band vote weight: linear falls to 0 behind the surface"
+    )
+    carve_fraction: float = Field(
+        0.5, gt=0.0, le=1.0, description="share of a voxel's votes that must see through it"
+    )
+    carve_min_views: int = Field(2, ge=1, description="views that must see through a voxel")
+    surface_opacity: float = Field(
+        0.5,
+        gt=0.0,
+        lt=1.0,
+        description="a ray's surface: its accumulated opacity passes this",
+    )
+    views_per_task: int = Field(4, ge=1, description="depth maps rendered per Ray task")
+
+
+class AppearanceConfig(StrictModel):
+    """Fitting the real-time appearance to the training photos (BakedSDF 3-4, BOG 6).
+
+    `model`: `vertex` is BakedSDF's per-vertex diffuse + SG lobes; `triplane` is BOG's volume
+    texture, triplanes plus a low-resolution voxel grid sampled at the surface point. Left
+    unset, each method takes its own (bakedsdf: vertex, bog: triplane).
+    """
+
+    model: Literal["vertex", "triplane"] | None = Field(
+        None, description="appearance model; none: the method's own"
+    )
+    triplane_resolution: int = Field(
+        512, ge=8, le=4096, description="texels per side of each triplane over [-2, 2]^2"
+    )
+    voxel_resolution: int = Field(
+        64, ge=4, le=512, description="texels per side of the voxel grid over [-2, 2]^3"
+    )
     steps: int = Field(20_000, ge=1, description="optimiser steps (BakedSDF: 150,000)")
     batch_pixels: int = Field(16_384, ge=64, description="training pixels per step")
     lr_init: float = Field(1e-2, gt=0, description="log-linear decay from here ...")
@@ -282,8 +321,15 @@ class ReconstructionConfig(StrictModel):
     proposal: ProposalConfig = ProposalConfig()
     opacity_field: OpacityFieldConfig = OpacityFieldConfig()
     mesh: MeshConfig = MeshConfig()
+    fusion: FusionConfig = FusionConfig()
     simplify: SimplifyConfig = SimplifyConfig()
     appearance: AppearanceConfig = AppearanceConfig()
+
+    def appearance_model(self) -> str:
+        """The appearance model this job fits: the configured one, else the method's own."""
+        if self.appearance.model is not None:
+            return self.appearance.model
+        return "triplane" if self.method == "bog" else "vertex"
 
 
 # Each preset is a set of overrides on the base config (design.md, "Presets").
@@ -326,7 +372,14 @@ PRESETS: dict[str, dict[str, Any]] = {
             "log_every": 50,
         },
         "mesh": {"resolution": 128, "block_cells": 32, "visibility_stride": 2},
-        "appearance": {"steps": 300, "batch_pixels": 4096, "log_every": 50},
+        "fusion": {"resolution": 256},
+        "appearance": {
+            "steps": 300,
+            "batch_pixels": 4096,
+            "log_every": 50,
+            "triplane_resolution": 128,
+            "voxel_resolution": 32,
+        },
     },
     "preview": {
         "ingest": {"max_image_size": 800},
@@ -361,7 +414,13 @@ PRESETS: dict[str, dict[str, Any]] = {
             "eval_subrays": 4,
         },
         "mesh": {"resolution": 512, "visibility_stride": 2},
-        "appearance": {"steps": 3000, "batch_pixels": 8192},
+        "fusion": {"resolution": 512},
+        "appearance": {
+            "steps": 3000,
+            "batch_pixels": 8192,
+            "triplane_resolution": 256,
+            "voxel_resolution": 32,
+        },
     },
     "standard": {},
     "paper": {
@@ -378,8 +437,23 @@ PRESETS: dict[str, dict[str, Any]] = {
             "intervals": 64,
         },
         "mesh": {"resolution": 2048},
-        "appearance": {"steps": 150_000, "lr_init": 1e-3, "lr_final": 1e-5},
+        "fusion": {"resolution": 8192},
+        "appearance": {
+            "steps": 150_000,
+            "lr_init": 1e-3,
+            "lr_final": 1e-5,
+            "triplane_resolution": 2048,
+            "voxel_resolution": 256,
+        },
     },
+}
+
+
+# What a method changes on top of any preset, before the user's own overrides (BOG 5: BOG's
+# dense fused mesh is decimated, then culled to what the training cameras see).
+METHOD_DEFAULTS: dict[str, dict[str, Any]] = {
+    "bakedsdf": {},
+    "bog": {"simplify": {"ratio": 0.25, "cull": True}},
 }
 
 
@@ -447,7 +521,8 @@ def resolve(
     file: Path | None = None,
     assignments: list[str] = (),
 ) -> ReconstructionConfig:
-    """Preset, then file, then `key.path=value` assignments, then the method: later ones win.
+    """Preset, then the method's defaults (METHOD_DEFAULTS), then file, then `key.path=value`
+    assignments, then the method: later ones win.
 
     A file may name its own `preset`; the explicit `preset_name` argument is used otherwise.
     """
@@ -458,6 +533,8 @@ def resolve(
         overrides = _deep_merge(overrides, parse_assignment(assignment))
     if method is not None:
         overrides = _deep_merge(overrides, {"method": method})
+    chosen = overrides.get("method", config.method)
+    overrides = _deep_merge(METHOD_DEFAULTS.get(chosen, {}), overrides)
     # Validated once, as a whole: keys that must agree (beta_1 and proposal_samples) can be
     # changed together by separate assignments.
     return apply_overrides(config, overrides)

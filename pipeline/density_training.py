@@ -108,7 +108,6 @@ def train_density_field(
 
 def render_density_image(params, specs: DensitySpecs, config: ProposalConfig, camera) -> dict:
     """rgb, depth, acc of one camera as [H, W, ...]."""
-    model = DensityModel(specs, config)
-    return field_training.render_image(
-        lambda o, d: model.render(params, {}, o, d), camera, config.render_chunk
+    return field_training.render_model_image(
+        DensityModel(specs, config), params, {}, camera, config.render_chunk
     )

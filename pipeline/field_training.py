@@ -248,21 +248,49 @@ def _report(
     )
 
 
+_COMPILED_RENDERS: dict = {}
+_MAX_COMPILED_RENDERS = 16
+
+
+def compiled_render(model) -> Callable:
+    """`model.render(params, frozen, origins, dirs)` jitted once per model (its type, specs,
+    config and sub-rays), so every image of every call reuses one compilation: a fresh jit per
+    image costs seconds of compiling on a CPU, more than rendering a small view."""
+    key = (type(model).__qualname__, model.specs, model.config.model_dump_json(), model.subrays)
+    compiled = _COMPILED_RENDERS.get(key)
+    if compiled is None:
+        if len(_COMPILED_RENDERS) >= _MAX_COMPILED_RENDERS:
+            _COMPILED_RENDERS.pop(next(iter(_COMPILED_RENDERS)))
+        compiled = _COMPILED_RENDERS[key] = jax.jit(model.render)
+    return compiled
+
+
+def render_model_image(model, params, frozen, camera: Camera, chunk: int, subrays: int = 1):
+    """`render_image` of a `FieldModel`'s trained parameters, compiled once (compiled_render)."""
+    render = compiled_render(model)
+    return render_image(
+        lambda o, d: render(params, frozen, o, d), camera, chunk, subrays, compile=False
+    )
+
+
 def render_image(
     render: Callable[[jax.Array, jax.Array], dict],
     camera: Camera,
     chunk: int,
     subrays: int = 1,
+    compile: bool = True,
 ) -> dict:
     """Render one camera in chunks of `chunk` rays: each output as [H, W, ...].
 
-    `render(origins, dirs)` renders rays [chunk, 3] deterministically. With `subrays` S > 1,
-    each pixel is the mean of S stratified sub-rays over its footprint (supersampling).
+    `render(origins, dirs)` renders rays [chunk, 3] deterministically (jitted here unless
+    `compile` is False: an already compiled one). With `subrays` S > 1, each pixel is the mean
+    of S stratified sub-rays over its footprint (supersampling).
     """
     origins, dirs = camera_rays(camera, subrays)
     flat_o = jnp.asarray(origins.reshape(-1, 3), jnp.float32)
     flat_d = jnp.asarray(dirs.reshape(-1, 3), jnp.float32)
-    render = jax.jit(render)
+    if compile:
+        render = jax.jit(render)
     chunk = max(subrays, chunk - chunk % subrays)  # a chunk holds whole pixels
     pieces = []
     for begin in range(0, flat_o.shape[0], chunk):

@@ -78,17 +78,40 @@ def touched_blocks(
     reaches: each pixel's ray from mu in front of its surface to mu behind it (mu in contracted
     units), taken as the box around its ends (and middle, where contracted) grown by the pixel's
     footprint there, plus a quarter voxel for the bend of a ray in contracted space."""
+    low, high = _pixel_boxes(depth, camera, grid, truncation)
+    return blocks_of_keys(_box_keys(low, high, grid), grid)
+
+
+def coarse_pixels(
+    depth: np.ndarray, camera: Camera, grid: BlockGrid, truncation: float
+) -> np.ndarray:
+    """[H, W] bool: the pixels whose truncation band is too wide for the grid's blocks (it spans
+    more than `_MAX_SPAN` - 1 blocks along an axis, which `touched_blocks` refuses). A pixel
+    that wide holds no surface detail at this grid's resolution: far surfaces of an unbounded
+    scene seen by a low-resolution camera, where the contraction squeezes its footprint's
+    world width into many voxels' worth."""
+    low, high = _pixel_boxes(depth, camera, grid, truncation)
+    b, n = grid.block_cells, grid.blocks_per_axis
+    first = np.clip(np.floor(low / b), 0, n - 1)
+    last = np.clip(np.floor(high / b), 0, n - 1)
+    coarse = np.zeros(depth.shape, bool)
+    coarse[np.isfinite(depth) & (depth > 0)] = np.any(last - first >= _MAX_SPAN, axis=1)
+    return coarse
+
+
+def _pixel_boxes(depth, camera: Camera, grid: BlockGrid, truncation: float):
+    """(low, high), each [P, 3] in grid units: the box of each seen pixel's band, in the raster
+    order of the pixels with a finite positive depth."""
     points, dirs = surface_points(depth, camera)
     pixel = 0.75 / min(camera.fx, camera.fy)  # the widest a pixel's frustum is, per unit depth
     # Bands wholly inside the unit ball need no contraction: their ends are mu away in the world.
     in_ball = np.linalg.norm(points, axis=1) + truncation <= 1.0
-    if in_ball.all():
-        parts = [(points, dirs, False)]
-    else:
-        parts = [(points[in_ball], dirs[in_ball], False), (points[~in_ball], dirs[~in_ball], True)]
-    boxes = [_band_boxes(p, d, camera, grid, truncation, pixel, c) for p, d, c in parts]
-    low, high = (np.concatenate([box[k] for box in boxes]) for k in range(2))
-    return blocks_of_keys(_box_keys(low, high, grid), grid)
+    low, high = np.zeros_like(points), np.zeros_like(points)
+    for part, contracted in ((in_ball, False), (~in_ball, True)):
+        if part.any():
+            box = _band_boxes(points[part], dirs[part], camera, grid, truncation, pixel, contracted)
+            low[part], high[part] = box
+    return low, high
 
 
 def _band_boxes(p, d, camera, grid, truncation, pixel, contracted):
@@ -147,6 +170,8 @@ def _box_keys(low: np.ndarray, high: np.ndarray, grid: BlockGrid) -> np.ndarray:
             f"than {_MAX_SPAN} blocks of {b} voxels; render depth maps with more pixels, or use "
             f"larger blocks or a coarser grid"
         )
+    if len(span) == 0:  # a view that saw no surface (or none on the grid) bands nothing
+        return np.zeros(0, np.int64)
     m = _MAX_SPAN
     codes = (block_keys(low, grid) * m + span[:, 0]) * m * m + span[:, 1] * m + span[:, 2]
     codes = unique_keys(codes[np.r_[True, codes[1:] != codes[:-1]]])  # raster neighbours repeat

@@ -137,8 +137,10 @@ def render_opacity_image(
     of `subrays` (default `config.eval_subrays`) sub-rays over its footprint."""
     model = OpacityModel(specs, config, config.subrays)
     frozen = {"proposals": proposal_params["proposals"]}
-    return field_training.render_image(
-        lambda o, d: model.render(params, frozen, o, d),
+    return field_training.render_model_image(
+        model,
+        params,
+        frozen,
         camera,
         config.render_chunk,
         config.eval_subrays if subrays is None else subrays,

@@ -27,6 +27,8 @@ from pipeline.sample_scene import (
     vertex_normals,
 )
 from pipeline.spherical_gaussians import NEAR_LOBES, near_faces
+from pipeline.textured_asset import TexturedAsset
+from pipeline.volume_textures import CHANNELS, channel_slices
 
 CLEAR = np.array([40, 44, 52], np.uint8)
 
@@ -109,3 +111,46 @@ def _lobe_codes(normals: np.ndarray, rng: np.random.Generator) -> dict:
         "colour": (rng.uniform(0.0, 1.0, (count, NEAR_LOBES, 3)) * strength).astype(np.uint8),
         "sharpness": rng.integers(0, 256, (count, NEAR_LOBES)).astype(np.uint8),
     }
+
+
+def sample_textured_asset(
+    subdivisions: int = 0,
+    views: int = 8,
+    width: int = 480,
+    height: int = 360,
+    triplane_resolution: int = 512,
+    voxel_resolution: int = 64,
+    seed: int = 0,
+) -> TexturedAsset:
+    """The sample scene's mesh and cameras (`sample_asset`) with seeded random model-B
+    textures: planes [3, P, P, C] and voxels [V, V, V, C] uint8 in which every channel varies
+    around a centre (the lobe colours low, so that the lobes show without clipping most
+    pixels), planes and voxels alike."""
+    base = sample_asset(
+        subdivisions=subdivisions, views=views, width=width, height=height, seed=seed
+    )
+    rng = np.random.default_rng([seed, 2])
+    P, V = triplane_resolution, voxel_resolution
+    centre, spread = _texel_ranges()
+
+    def texels(shape: tuple[int, ...]) -> np.ndarray:
+        t = centre + spread * rng.uniform(-1.0, 1.0, (*shape, CHANNELS))
+        return np.round(np.clip(t, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+    return TexturedAsset(
+        base.vertices, base.faces, texels((3, P, P)), texels((V, V, V)), base.clear, base.extras
+    )
+
+
+def _texel_ranges() -> tuple[np.ndarray, np.ndarray]:
+    """Per channel, the centre and half-width [C] of the random texels. Four textures at the
+    centre t give u = sigmoid(24 (t - 0.5)): 0.5 for diffuse, mean and sharpness, about 0.1 for
+    the lobe colours."""
+    slices = channel_slices()
+    centre = np.full(CHANNELS, 0.5)
+    spread = np.full(CHANNELS, 0.2)
+    centre[slices["colour"].ravel()] = 0.41
+    spread[slices["colour"].ravel()] = 0.08
+    spread[slices["mean"].ravel()] = 0.3
+    spread[slices["sharpness"]] = 0.25
+    return centre, spread

@@ -174,7 +174,6 @@ def train_sdf_field(
 
 def render_image(params, specs: FieldSpecs, config: FieldConfig, camera: Camera) -> dict:
     """Render one camera at the end-of-training beta: rgb, depth, acc, normal as [H, W, ...]."""
-    model = SdfModel(specs, config)
-    return field_training.render_image(
-        lambda o, d: model.render(params, {}, o, d), camera, config.render_chunk
+    return field_training.render_model_image(
+        SdfModel(specs, config), params, {}, camera, config.render_chunk
     )

@@ -387,31 +387,96 @@ def fuse_depth_maps(
     `progress(done, total)` is called after each view of each of the three passes
     (total = 3 * views).
     """
+    total = 3 * len(cameras)
+    blocks, touched = touched_by_views(
+        depths, cameras, grid, params, None if progress is None else progress
+    )
+    return fuse_blocks(
+        depths,
+        cameras,
+        grid,
+        blocks,
+        touched,
+        params,
+        None if progress is None else lambda d, _: progress(len(cameras) + d, total),
+    )
+
+
+def touched_by_views(
+    depths: Sequence[np.ndarray] | np.ndarray,
+    cameras: Sequence[Camera],
+    grid: BlockGrid,
+    params: FusionParams = FusionParams(),
+    progress: Progress | None = None,
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Fusion's first pass: the blocks [N, 3] some view's truncation band reaches (sorted by
+    key), and each view's block keys [k_v] (`fusion_blocks.block_keys`).
+
+    `progress(done, total)` after each view, total = 3 * views (the whole fusion's count)."""
     _check_inputs(depths, cameras)
     truncation = params.truncation_voxels * grid.voxel
-    total, done = 3 * len(cameras), 0
-
-    def step() -> None:
-        nonlocal done
-        done += 1
-        if progress is not None:
-            progress(done, total)
-
     touched = []
-    for depth, camera in zip(depths, cameras, strict=True):
+    for done, (depth, camera) in enumerate(zip(depths, cameras, strict=True), start=1):
         touched.append(
             block_keys(touched_blocks(np.asarray(depth), camera, grid, truncation), grid)
         )
-        step()
-    blocks = blocks_of_keys(unique_keys(np.concatenate(touched)), grid)
-    volume = empty_volume(blocks, grid, truncation)
+        if progress is not None:
+            progress(done, 3 * len(cameras))
+    keys = unique_keys(np.concatenate(touched)) if touched else np.zeros(0, np.int64)
+    return blocks_of_keys(keys, grid), touched
+
+
+def fuse_blocks(
+    depths: Sequence[np.ndarray] | np.ndarray,
+    cameras: Sequence[Camera],
+    grid: BlockGrid,
+    blocks: np.ndarray,
+    touched: Sequence[np.ndarray],
+    params: FusionParams = FusionParams(),
+    progress: Progress | None = None,
+) -> SparseTSDF:
+    """Fusion's second and third passes on `blocks` [N, 3] only (any subset of the first pass's
+    blocks; `touched` its per-view keys): every view's band votes, then its free votes. Each
+    voxel's votes depend on its own position only, so fusing disjoint subsets and merging them
+    (`merge_volumes`) gives exactly the whole fusion: that is how it is sharded.
+
+    `progress(done, total)` after each view of each pass, total = 2 * views."""
+    _check_inputs(depths, cameras)
+    volume = empty_volume(blocks, grid, params.truncation_voxels * grid.voxel)
     in_ball, keys = _blocks_in_ball(volume.blocks, grid), volume.block_keys
-    for depth, camera, view_keys in zip(depths, cameras, touched, strict=True):
-        slots = np.searchsorted(keys, view_keys)
-        _integrate_band(volume, _prepare_view(depth, camera), slots, in_ball, params)
-        step()
-    count_free_votes(volume, depths, cameras, params, after_view=step)
+    total = 2 * len(cameras)
+    views = zip(depths, cameras, touched, strict=True)
+    for done, (depth, camera, view_keys) in enumerate(views, start=1):
+        slots = _slots_of_keys(keys, np.asarray(view_keys))
+        _integrate_band(volume, _prepare_view(depth, camera), slots[slots >= 0], in_ball, params)
+        if progress is not None:
+            progress(done, total)
+    counted = iter(range(len(cameras) + 1, total + 1))
+    count_free_votes(
+        volume,
+        depths,
+        cameras,
+        params,
+        after_view=None if progress is None else lambda: progress(next(counted), total),
+    )
     return volume
+
+
+def merge_volumes(parts: Sequence[SparseTSDF]) -> SparseTSDF:
+    """One volume of the blocks of `parts` (disjoint block sets of the same grid), sorted."""
+    if not parts:
+        raise InputError("no fused volumes to merge")
+    grid, truncation = parts[0].grid, parts[0].truncation
+    blocks = np.concatenate([p.blocks for p in parts])
+    order = np.argsort(block_keys(blocks, grid), kind="stable")
+    arrays = [
+        np.concatenate([getattr(p, name) for p in parts])[order]
+        for name in ("weighted_sum", "weight", "band_votes", "free_votes")
+    ]
+    merged = SparseTSDF(grid, truncation, blocks[order], *arrays)
+    if len(np.unique(merged.block_keys)) != len(blocks):
+        raise InputError("the fused volumes to merge share blocks")
+    return merged
 
 
 def _check_inputs(depths, cameras: Sequence[Camera]) -> None:

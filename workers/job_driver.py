@@ -15,7 +15,8 @@ whose worker died (`max_retries`) and one that raised `TransientError` (`retry_e
 an `InputError` (the user's to fix) or any other error fails the job at once, naming the stage.
 
 Ray: an already connected Ray is used as it is; otherwise `ray.init()` joins the cluster at
-`RAY_ADDRESS` if set, else starts a local Ray, and shuts it down at the end.
+`RAY_ADDRESS` if set, else starts a local Ray of its own (never one a `ray start` left running
+on this machine: `RAY_ADDRESS=auto` joins that), and shuts it down at the end.
 """
 
 from __future__ import annotations
@@ -180,7 +181,9 @@ def connect_ray() -> bool:
     if os.environ.get("RAY_ADDRESS"):
         ray.init(log_to_driver=False)
     else:
-        ray.init(include_dashboard=False, log_to_driver=False)
+        # "local": a Ray of its own, never a cluster some `ray start` left on this machine
+        # (which a bare ray.init() would join; set RAY_ADDRESS=auto for that).
+        ray.init(address="local", include_dashboard=False, log_to_driver=False)
     return True
 
 

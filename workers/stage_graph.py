@@ -15,6 +15,7 @@ from workers.stages import (
     evaluate,
     export,
     field,
+    fusion,
     grid,
     ingest,
     mesh,
@@ -22,12 +23,14 @@ from workers.stages import (
     poses,
     proposal,
     simplify,
+    surface_depths,
 )
 from workers.stages.base import Stage
 
 
-def _later_stages(appearance_fn) -> tuple[Stage, ...]:
-    """simplify .. evaluate: the same stages for both methods but the appearance model."""
+def _later_stages() -> tuple[Stage, ...]:
+    """simplify .. evaluate: the same stages for both methods (the config picks the appearance
+    model, and BOG's simplification decimates and culls: pipeline/config.METHOD_DEFAULTS)."""
     return (
         # Fans out Ray tasks of its own (decimation chunks, culling views).
         Stage(
@@ -39,9 +42,9 @@ def _later_stages(appearance_fn) -> tuple[Stage, ...]:
         # One CPU, not the node's: it fans out rasterisation tasks before it fits on its device.
         Stage(
             "appearance",
-            appearance_fn,
+            appearance.run,
             needs=("simplify", "field", "ingest", "poses"),
-            config_sections=("appearance", "data", "seed"),
+            config_sections=("method", "appearance", "data", "seed"),
             gpus=True,
         ),
         Stage("export", export.run, needs=("simplify", "appearance", "field")),
@@ -71,15 +74,17 @@ METHODS: dict[str, tuple[Stage, ...]] = {
             cpus=None,
             gpus=True,
         ),
-        # Both fan out Ray tasks of their own; the stage task itself only waits on them.
+        # Both fan out Ray tasks of their own; the stage task itself mostly waits on them, so it
+        # holds no CPU (on a 2-CPU node one held CPU would halve the fan-out).
         Stage(
             "grid",
             grid.run,
             needs=("field", "ingest", "poses"),
             config_sections=("data", "field", "mesh"),
+            cpus=0,
         ),
-        Stage("mesh", mesh.run, needs=("grid",), config_sections=("mesh",)),
-        *_later_stages(appearance.run),
+        Stage("mesh", mesh.run, needs=("grid",), config_sections=("mesh",), cpus=0),
+        *_later_stages(),
     ),
     "bog": (
         _INGEST,
@@ -103,9 +108,17 @@ METHODS: dict[str, tuple[Stage, ...]] = {
             cpus=None,
             gpus=True,
         ),
-        Stage("grid", None, needs=("field",)),  # volumetric fusion (BOG 4): not a stage yet
-        Stage("mesh", None, needs=("grid",)),
-        *_later_stages(None),  # BOG's triplane + voxel appearance: not built yet
+        # Each training view's surface in the opacity grid, as Ray tasks by views; then their
+        # volumetric fusion (BOG 4), as Ray tasks by blocks. Like BakedSDF's, they hold no CPU.
+        Stage(
+            "grid",
+            surface_depths.run,
+            needs=("field", "proposal", "ingest", "poses"),
+            config_sections=("data", "proposal", "opacity_field", "fusion"),
+            cpus=0,
+        ),
+        Stage("mesh", fusion.run, needs=("grid",), config_sections=("fusion",), cpus=0),
+        *_later_stages(),
     ),
 }
 

@@ -2,16 +2,19 @@
 
 Each scene is drawn at 1280x720 (or `--size`) from its first camera, `warmup` frames and then
 `frames` frames, each waited for on the GPU (a 1-pixel readPixels) before the next starts:
-- `kiln_sg`: the viewer's spherical-Gaussian shader, no anti-aliasing;
+- `kiln_sg`: the viewer's spherical-Gaussian shader (model A's per-vertex codes or model B's
+  triplane + voxel textures, whichever the scene holds), no anti-aliasing;
 - `kiln_sg_taa`: the same with temporal anti-aliasing (jittered draw + resolve pass);
 - `plain`: the peer, the same buffers drawn with the diffuse vertex colour only: what a generic
   glTF viewer shows of the file, so the ratio is the price of view dependence.
-Rows give the mean, median and p95 milliseconds per frame. Scenes: the bundled sample's
-ground-truth mesh as a BakedSDF asset (pipeline/sample_asset.py, subdivided to about 530k
-faces, the size of a preview bake), and any exported `scene.glb[.gz]` named with `--scene`.
-BOG's asset (triplane + voxel textures) is not exported yet: the bench says so rather than
-inventing one. Without a GPU Chromium renders with SwiftShader on the CPU (the row says which
-renderer ran), so these times measure the CPU, not what a GPU would do.
+Rows give the mean, median and p95 milliseconds per frame, the model drawn and the scene's
+bytes on the GPU. Scenes: the bundled sample's ground-truth mesh (pipeline/sample_asset.py,
+subdivided to about 530k faces, the size of a preview bake) as a BakedSDF asset and as a BOG
+asset with seeded random textures at the default resolutions
+(`pipeline/sample_asset.sample_textured_asset`), and
+any exported `scene.glb[.gz]` named with `--scene`. Without a GPU Chromium renders with
+SwiftShader on the CPU (the row says which renderer ran), so these times measure the CPU, not
+what a GPU would do.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import numpy as np
 
 from pipeline.cameras import Camera
 from pipeline.gltf_export import decode_glb, encode_glb, gzip_bytes
-from pipeline.sample_asset import sample_asset
+from pipeline.sample_asset import sample_asset, sample_textured_asset
 from workers.benchmark_process import machine
 from workers.headless_chromium import Chromium
 from workers.viewer_driver import ViewerPage, serve_folder, write_export_folder
@@ -42,7 +45,10 @@ def benchmark_viewer(
     width, height = size
     rows, info = [], {}
     with tempfile.TemporaryDirectory(prefix="kiln-bench-viewer-") as tmp:
-        cases = {f"bakedsdf_sample_{subdivisions}x": _sample_scene(subdivisions)}
+        cases = {
+            f"bakedsdf_sample_{subdivisions}x": _sample_scene(subdivisions),
+            f"bog_sample_{subdivisions}x": _sample_textured_scene(subdivisions),
+        }
         for path in scenes or []:
             cases[Path(path).name.split(".")[0]] = Path(path).read_bytes()
         with Chromium(width, height) as browser:
@@ -51,12 +57,15 @@ def benchmark_viewer(
                 with serve_folder(folder) as url:
                     viewer = ViewerPage(browser, url)
                     info = viewer.info()
+                    scene = viewer.page.evaluate(
+                        "({model: kiln.model, bytes: kiln.gpuBytes.total})"
+                    )
                     camera = _first_camera(data)
                     for impl, (shader, aa) in IMPLS.items():
                         viewer.set(camera=camera, shader=shader, aa=aa, mode="full")
                         viewer.measure(warmup)
                         times = np.asarray(viewer.measure(frames))
-                        rows.append(_row(case, impl, times, info["faces"]))
+                        rows.append(_row(case, impl, times, info["faces"], scene))
                     viewer.page.close()
     ratios = {}
     for case in cases:
@@ -75,7 +84,6 @@ def benchmark_viewer(
             "renderer": info.get("renderer"),
             "webgl": info.get("version"),
             "browser": info.get("user_agent"),
-            "bog": "not measured: the BOG asset (triplane + voxel appearance) is not exported yet",
         },
         "rows": rows,
         "ratios": ratios,
@@ -84,6 +92,11 @@ def benchmark_viewer(
 
 def _sample_scene(subdivisions: int) -> bytes:
     return encode_glb(sample_asset(subdivisions=subdivisions, views=1, width=1280, height=720))
+
+
+def _sample_textured_scene(subdivisions: int) -> bytes:
+    asset = sample_textured_asset(subdivisions=subdivisions, views=1, width=1280, height=720)
+    return encode_glb(asset)
 
 
 def _gzipped(data: bytes) -> bytes:
@@ -98,10 +111,12 @@ def _first_camera(data: bytes) -> Camera | None:
     return Camera.from_dict(cameras[0]) if cameras else None
 
 
-def _row(case: str, impl: str, times: np.ndarray, faces: float) -> dict:
+def _row(case: str, impl: str, times: np.ndarray, faces: float, scene: dict) -> dict:
     return {
         "case": case,
         "impl": impl,
+        "model": scene["model"],
+        "gpu_bytes": int(scene["bytes"]),
         "faces": int(faces),
         "frames": len(times),
         "ms_per_frame": float(times.mean()),

@@ -1,4 +1,6 @@
-// Kiln viewer: fetching and reading the exported scene (pipeline/gltf_export.py's layout).
+// Kiln viewer: fetching and reading the exported scene (pipeline/gltf_export.py's layouts:
+// "bakedsdf-sg", model A, per-vertex spherical Gaussians, and "bog-triplane-sg", model B,
+// triplane + voxel textures, whose images textures.js decodes).
 // A file served gzipped with Content-Encoding arrives decoded; a .glb.gz served as plain bytes
 // (object storage, a file server) is recognised by its gzip magic and decoded here.
 (function (Kiln) {
@@ -8,7 +10,7 @@
   const CHUNK_JSON = 0x4e4f534a;
   const CHUNK_BIN = 0x004e4942;
   const WIDTHS = { SCALAR: 1, VEC2: 2, VEC3: 3, VEC4: 4 };
-  const FORMATS = ["bakedsdf-sg"];
+  const FORMATS = ["bakedsdf-sg", "bog-triplane-sg"];
 
   async function fetchBytes(url, onProgress) {
     let response;
@@ -98,8 +100,9 @@
     };
   }
 
-  // The scene: primitives with their accessors, the bufferViews' bytes and targets, Kiln's
-  // facts (`kiln`: format, decodings, sharpness range, clear colour, bounds) and cameras.
+  // The scene: primitives with their accessors, the bufferViews' bytes and targets, the
+  // textures' images ({name, mimeType, bytes}, by texture index), Kiln's facts (`kiln`: format,
+  // decodings, sharpness range, clear colour, bounds; model B's texture manifest) and cameras.
   function readScene(bytes) {
     const { json, bin } = parseGlb(bytes);
     const extras = (json.asset && json.asset.extras) || {};
@@ -119,7 +122,12 @@
       while (`_sg_mean_${lobes}` in attributes) lobes++;
       return { lobes, attributes, indices: accessor(json, p.indices), mode: p.mode === undefined ? 4 : p.mode };
     });
-    return { kiln, extras, views, primitives, cameras: extras.cameras || [] };
+    const textures = (json.textures || []).map((texture) => {
+      const image = json.images[texture.source];
+      if (image.bufferView === undefined) throw new Error(`image ${texture.source} is not in the GLB's buffer`);
+      return { name: image.name || texture.name || "", mimeType: image.mimeType, bytes: views[image.bufferView].bytes };
+    });
+    return { kiln, extras, views, primitives, textures, cameras: extras.cameras || [] };
   }
 
   async function loadScene(url, onProgress) {

@@ -5,7 +5,8 @@
 //   sharpness = exp(log(min) + u (log(max) - log(min))),
 //   rgb = clamp(diffuse + sum_i colour_i exp(sharpness_i (mean_i . d - 1)), 0, 1)
 // with d the unit direction from the camera to the fragment. LOBES is 3 on the near primitive
-// and 1 on the far one.
+// and 1 on the far one. Model B's shader (texturedFragment) gets the same codes from textures:
+// pipeline/volume_textures.py's shade_points per fragment, all lobes.
 (function (Kiln) {
   "use strict";
 
@@ -53,6 +54,33 @@ ${copies}  gl_Position = clipFromWorld * vec4(position, 1.0);
 `;
   }
 
+  // The spherical Gaussian of one lobe's codes along d, and the colour a debug mode shows of
+  // the decoded diffuse and the lobes' sum: both scene shaders' common part.
+  const LOBE = `vec3 lobe(vec3 meanCode, vec3 colourCode, float scaleCode, vec3 d) {
+  vec3 mu = 2.0 * meanCode - 1.0;
+  mu = mu / max(length(mu), 1e-6);
+  float sharpness = exp(logSharpnessMin + scaleCode * logSharpnessRange);
+  return colourCode * exp(sharpness * (dot(mu, d) - 1.0));
+}
+`;
+
+  function finish(diffuse) {
+    return `  vec3 rgb;
+  if (mode == 1) {
+    rgb = ${diffuse};
+  } else if (mode == 2) {
+    rgb = specular;
+  } else if (mode == 3) {
+    vec3 n = normalize(cross(dFdx(vWorld), dFdy(vWorld)));
+    if (dot(n, d) > 0.0) n = -n;
+    rgb = 0.5 + 0.5 * n;
+  } else {
+    rgb = ${diffuse} + specular;
+  }
+  colour = vec4(clamp(rgb, 0.0, 1.0), 1.0);
+`;
+  }
+
   function sceneFragment(lobes) {
     let lobeSum = "";
     for (let i = 0; i < lobes; i++) lobeSum += `  specular += lobe(vMean${i}, vColor${i}, vScale${i}, d);\n`;
@@ -67,30 +95,89 @@ uniform float logSharpnessMin;
 uniform float logSharpnessRange;
 out vec4 colour;
 
-vec3 lobe(vec3 meanCode, vec3 colourCode, float scaleCode, vec3 d) {
-  vec3 mu = 2.0 * meanCode - 1.0;
-  mu = mu / max(length(mu), 1e-6);
-  float sharpness = exp(logSharpnessMin + scaleCode * logSharpnessRange);
-  return colourCode * exp(sharpness * (dot(mu, d) - 1.0));
-}
-
+${LOBE}
 void main() {
   vec3 d = normalize(vWorld - eye);
   vec3 specular = vec3(0.0);
-${lobeSum}  vec3 rgb;
-  if (mode == 1) {
-    rgb = vDiffuse;
-  } else if (mode == 2) {
-    rgb = specular;
-  } else if (mode == 3) {
-    vec3 n = normalize(cross(dFdx(vWorld), dFdy(vWorld)));
-    if (dot(n, d) > 0.0) n = -n;
-    rgb = 0.5 + 0.5 * n;
-  } else {
-    rgb = vDiffuse + specular;
+${lobeSum}${finish("vDiffuse")}}
+`;
   }
-  colour = vec4(clamp(rgb, 0.0, 1.0), 1.0);
+
+  // Model B ("bog-triplane-sg"): only the position is interpolated. Per fragment x is contracted
+  // (mip-NeRF 360: z = x |x|<=1, else (2 - 1/|x|) x/|x|, written as pipeline/contraction.py
+  // writes it), texture coordinate s = (z + 2) / 4, and each RGBA group g sums its 4 samples
+  // (the 3 planes' layer g, bilinear; voxel group g, trilinear), t in [0, 4]; the codes are
+  // u = sigmoid(featureScale (2 t - 4)), channel c being group c / 4's component c % 4.
+  const TEXTURED_VERTEX = `#version 300 es
+layout(location = 0) in vec3 position;
+uniform mat4 clipFromWorld;
+out vec3 vWorld;
+void main() {
+  vWorld = position;
+  gl_Position = clipFromWorld * vec4(position, 1.0);
 }
+`;
+
+  // Sampler names, in the texture units textures.bindTextures binds them to.
+  function texturedSamplers(kiln) {
+    return [...kiln.planes.textures.map((_, k) => `plane${k}`), ...kiln.voxels.textures.map((_, g) => `voxels${g}`)];
+  }
+
+  // The fragment shader for the file's manifest (`asset.extras.kiln`): the planes' axes, the
+  // channels' names and order and the lobe count come from it.
+  function texturedFragment(kiln) {
+    const groups = kiln.groups.length;
+    if (kiln.planes.atlas.tiles !== groups || kiln.voxels.textures.length !== groups) {
+      throw new Error(`the manifest's ${groups} channel groups do not match its textures`);
+    }
+    const swizzles = kiln.planes.axes.map(([a, b]) => "xyz"[a] + "xyz"[b]);
+    const channel = (name) => {
+      const c = kiln.channels.indexOf(name);
+      if (c < 0) throw new Error(`the manifest has no channel ${name}`);
+      return `u${Math.floor(c / 4)}.${"rgba"[c % 4]}`;
+    };
+    const vector = (prefix, components) => `vec3(${[...components].map((a) => channel(`${prefix}.${a}`)).join(", ")})`;
+    let samples = "";
+    for (let g = 0; g < groups; g++) {
+      const taps = swizzles.map((axes, k) => `texture(plane${k}, vec3(s.${axes}, ${g}.0))`);
+      samples += `  vec4 u${g} = code(${taps.join(" + ")} + texture(voxels${g}, s));\n`;
+    }
+    let lobeSum = "";
+    for (let i = 0; i < kiln.lobes; i++) {
+      lobeSum += `  specular += lobe(${vector(`sg_mean_${i}`, "xyz")}, ${vector(`sg_color_${i}`, "rgb")}, ${channel(`sg_scale_${i}`)}, d);\n`;
+    }
+    const samplers = texturedSamplers(kiln)
+      .map((name) => `uniform ${name.startsWith("plane") ? "sampler2DArray" : "sampler3D"} ${name};`)
+      .join("\n");
+    return `#version 300 es
+precision highp float;
+precision highp sampler2DArray;
+precision highp sampler3D;
+in vec3 vWorld;
+uniform vec3 eye;
+uniform int mode;
+uniform float logSharpnessMin;
+uniform float logSharpnessRange;
+uniform float featureScale;
+${samplers}
+out vec4 colour;
+
+vec3 contract(vec3 x) {
+  float magSq = max(1.0, dot(x, x));
+  float mag = sqrt(magSq);
+  return x * ((2.0 * mag - 1.0) / magSq);
+}
+
+vec4 code(vec4 t) {
+  return 1.0 / (1.0 + exp(-featureScale * (2.0 * t - 4.0)));
+}
+
+${LOBE}
+void main() {
+  vec3 s = (contract(vWorld) + 2.0) / 4.0;
+${samples}  vec3 d = normalize(vWorld - eye);
+  vec3 specular = vec3(0.0);
+${lobeSum}${finish(vector("diffuse", "rgb"))}}
 `;
   }
 
@@ -246,6 +333,6 @@ void main() {
 `;
 
   Kiln.shaders = {
-    LOCATIONS, MODES, sceneVertex, sceneFragment, PLAIN_VERTEX, PLAIN_FRAGMENT, FULLSCREEN_VERTEX, COPY_FRAGMENT, RESOLVE_FRAGMENT,
+    LOCATIONS, MODES, sceneVertex, sceneFragment, TEXTURED_VERTEX, texturedFragment, texturedSamplers, PLAIN_VERTEX, PLAIN_FRAGMENT, FULLSCREEN_VERTEX, COPY_FRAGMENT, RESOLVE_FRAGMENT,
   };
 })((window.Kiln = window.Kiln || {}));

@@ -1,6 +1,8 @@
-// Kiln viewer: the page. Loads the scene, uploads its buffers, draws it each frame (no AA, or
-// TAA, see taa.js), shows a frame-time readout, and takes its settings from the URL's query
-// or #fragment:
+// Kiln viewer: the page. Loads the scene (model A, "bakedsdf-sg": per-vertex spherical
+// Gaussians; model B, "bog-triplane-sg": triplane + voxel textures, see textures.js), uploads
+// its buffers and textures, draws it each frame (no AA, or TAA, see taa.js), shows a readout
+// (frame time, model, bytes on the GPU), and takes its settings from the URL's query or
+// #fragment:
 //   ?scene=URL        the .glb or .glb.gz (default ../scene.glb.gz, beside export/viewer/)
 //   &camera=K|NAME|{json}   start at training camera K or NAME, or at a camera given as JSON
 //                     {fx, fy, cx, cy, width, height, c2w: 3 rows of 4} (OpenCV, scene units)
@@ -16,6 +18,7 @@
   "use strict";
   const M = Kiln.math;
   const S = Kiln.shaders;
+  const TEXTURED = "bog-triplane-sg";
 
   function compile(gl, vertexSource, fragmentSource) {
     const program = gl.createProgram();
@@ -80,6 +83,10 @@
         this._say(`loading scene… ${(got / 1e6).toFixed(1)}${total ? ` / ${(total / 1e6).toFixed(1)}` : ""} MB`),
       );
       this.scene = scene;
+      if (scene.kiln.format === TEXTURED) {
+        this._say("decoding textures…");
+        this.textures = await Kiln.textures.loadTextures(this.gl, scene);
+      }
       this._upload(scene);
       const bounds = scene.kiln.bounds;
       this.centre = M.scale(M.add(bounds.min, bounds.max), 0.5);
@@ -96,18 +103,26 @@
 
     _upload(scene) {
       const gl = this.gl;
+      let bufferBytes = 0;
       const buffers = scene.views.map((view) => {
         if (view.target !== gl.ARRAY_BUFFER && view.target !== gl.ELEMENT_ARRAY_BUFFER) return null;
         const buffer = gl.createBuffer();
         gl.bindBuffer(view.target, buffer);
         gl.bufferData(view.target, view.bytes, gl.STATIC_DRAW);
+        bufferBytes += view.bytes.length;
         return buffer;
       });
       const [low, high] = scene.kiln.sharpness_range;
       this.logSharpness = [Math.log(low), Math.log(high) - Math.log(low)];
       this.programs = {};
+      const textured = scene.kiln.format === TEXTURED;
+      if (textured) {
+        this.programs.textured = this._texturedProgram(scene.kiln);
+        this.featureScale = scene.kiln.feature_scale;
+      }
       this.primitives = scene.primitives.map((p) => {
-        if (!this.programs[p.lobes]) this.programs[p.lobes] = compile(gl, S.sceneVertex(p.lobes), S.sceneFragment(p.lobes));
+        const key = textured ? "textured" : p.lobes;
+        if (!this.programs[key]) this.programs[key] = compile(gl, S.sceneVertex(p.lobes), S.sceneFragment(p.lobes));
         const vao = gl.createVertexArray();
         gl.bindVertexArray(vao);
         for (const [name, a] of Object.entries(p.attributes)) {
@@ -119,13 +134,28 @@
         }
         gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, buffers[p.indices.view]);
         gl.bindVertexArray(null);
-        return { vao, lobes: p.lobes, count: p.indices.count, type: p.indices.componentType, offset: p.indices.byteOffset };
+        return { vao, program: key, count: p.indices.count, type: p.indices.componentType, offset: p.indices.byteOffset };
       });
       this.faces = scene.primitives.reduce((n, p) => n + p.indices.count / 3, 0);
+      this.gpuBytes = { buffers: bufferBytes, textures: textured ? this.textures.bytes : 0 };
+      this.gpuBytes.total = this.gpuBytes.buffers + this.gpuBytes.textures;
+      this.model = textured
+        ? `model B: triplanes 3×${scene.kiln.planes.resolution}² + voxels ${scene.kiln.voxels.resolution}³`
+        : `model A: per-vertex SG`;
       this.plainProgram = compile(gl, S.PLAIN_VERTEX, S.PLAIN_FRAGMENT);
       this.copyProgram = compile(gl, S.FULLSCREEN_VERTEX, S.COPY_FRAGMENT);
       this.resolveProgram = compile(gl, S.FULLSCREEN_VERTEX, S.RESOLVE_FRAGMENT);
       this.emptyVao = gl.createVertexArray();
+    }
+
+    // Model B's program, its samplers pointed at the units textures.bindTextures uses.
+    _texturedProgram(kiln) {
+      const gl = this.gl;
+      const program = compile(gl, S.TEXTURED_VERTEX, S.texturedFragment(kiln));
+      gl.useProgram(program.handle);
+      S.texturedSamplers(kiln).forEach((name, unit) => gl.uniform1i(program.uniforms[name], unit));
+      gl.useProgram(null);
+      return program;
     }
 
     _namedCamera(value) {
@@ -213,8 +243,9 @@
       gl.disable(gl.CULL_FACE);
       const clipF32 = new Float32Array(jittered);
       const plain = this.options.shader === "plain";
+      if (this.textures && !plain) Kiln.textures.bindTextures(gl, this.textures);
       for (const p of this.primitives) {
-        const program = plain ? this.plainProgram : this.programs[p.lobes];
+        const program = plain ? this.plainProgram : this.programs[p.program];
         gl.useProgram(program.handle);
         gl.uniformMatrix4fv(program.uniforms.clipFromWorld, false, clipF32);
         if (!plain) {
@@ -222,6 +253,7 @@
           gl.uniform1i(program.uniforms.mode, S.MODES[this.options.mode]);
           gl.uniform1f(program.uniforms.logSharpnessMin, this.logSharpness[0]);
           gl.uniform1f(program.uniforms.logSharpnessRange, this.logSharpness[1]);
+          if (p.program === "textured") gl.uniform1f(program.uniforms.featureScale, this.featureScale);
         }
         gl.bindVertexArray(p.vao);
         gl.drawElements(gl.TRIANGLES, p.count, p.type, p.offset);
@@ -318,7 +350,8 @@
       const camera = this.controls.fixed ? ` · camera ${this.cameraName || this.cameraIndex}` : "";
       hud.textContent =
         `${this.frameMs.toFixed(1)} ms/frame (${(1000 / Math.max(this.frameMs, 1e-3)).toFixed(0)} fps) · ` +
-        `draw ${this.cpuMs.toFixed(1)} ms · ${Math.round(this.faces).toLocaleString()} faces · ` +
+        `draw ${this.cpuMs.toFixed(1)} ms · ${this.model} · ${Math.round(this.faces).toLocaleString()} faces · ` +
+        `${(this.gpuBytes.total / 1e6).toFixed(1)} MB on the GPU · ` +
         `${this.canvas.width}×${this.canvas.height} · ${this.options.mode} · ` +
         `${this.options.aa === "taa" ? "TAA" : "no AA"} · ${this.controls.fly ? "fly" : "orbit"}${camera}`;
     }

@@ -9,6 +9,7 @@ from pipeline.errors import InputError
 from pipeline.fusion_blocks import (
     block_keys,
     blocks_of_keys,
+    coarse_pixels,
     contraction_scale,
     touched_blocks,
     unique_keys,
@@ -81,6 +82,12 @@ def test_depth_maps_too_coarse_for_the_grid_are_refused():
     fine = BlockGrid(513, 4, -1.0, 1.0)
     with pytest.raises(InputError, match="too coarse"):
         touched_blocks(depth, camera, fine, 3 * fine.voxel)
+    # The fusion stage drops such pixels instead (unknown: no vote); at a coarser grid none are.
+    coarse = coarse_pixels(depth, camera, fine, 3 * fine.voxel)
+    assert coarse.any() and not coarse[~np.isfinite(depth)].any()
+    kept = np.where(coarse, 0.0, depth)
+    touched_blocks(kept, camera, fine, 3 * fine.voxel)  # no longer refused
+    assert not coarse_pixels(depth, camera, BlockGrid(65, 8, -1.0, 1.0), 3 / 32).any()
 
 
 def test_block_keys_round_trip_and_unique_keys_sort():

@@ -2,22 +2,45 @@
 Khronos validator's verdict."""
 
 import gzip
+import io
 import json
 import struct
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import trimesh
+from PIL import Image
 
 from pipeline.baked_asset import BakedAsset
-from pipeline.gltf_export import decode_glb, encode_glb, gzip_bytes, write_scene
+from pipeline.contraction import contract
+from pipeline.gltf_export import (
+    _from_atlas,
+    _to_atlas,
+    decode_glb,
+    encode_glb,
+    gzip_bytes,
+    write_scene,
+)
 from pipeline.spherical_gaussians import (
     DECODINGS,
     NEAR_LOBES,
     SHARPNESS_MAX,
     SHARPNESS_MIN,
 )
+from pipeline.textured_asset import TexturedAsset
+from pipeline.volume_textures import (
+    CHANNEL_NAMES,
+    CHANNELS,
+    FEATURE_SCALE,
+    byte_texel,
+    codes_from_features,
+)
+from pipeline.volume_textures import features as _features
 from tests.gltf_validator import messages, validate_or_skip
+
+features = jax.jit(_features, static_argnums=3)
 
 EXTRAS = {"transform": [[2.0, 0.0, 0.0, 0.5], [0.0, 2.0, 0.0, 0.0], [0.0, 0.0, 2.0, 0.0]]}
 
@@ -314,3 +337,222 @@ def test_encode_refuses_what_it_cannot_write(asset):
     )
     with pytest.raises(ValueError, match="kiln"):
         encode_glb(reserved)
+
+
+# --- "bog-triplane-sg": the triplane + voxel textured asset ---------------------------------
+
+
+def textured_asset(P: int = 16, V: int = 8, seed: int = 0) -> TexturedAsset:
+    """An icosphere, partly outside the unit ball, with random uint8 textures."""
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=1.3)
+    rng = np.random.default_rng(seed)
+    return TexturedAsset(
+        vertices=mesh.vertices.astype(np.float32),
+        faces=mesh.faces.astype(np.uint32),
+        planes=rng.integers(0, 256, (3, P, P, CHANNELS), dtype=np.uint8),
+        voxels=rng.integers(0, 256, (V, V, V, CHANNELS), dtype=np.uint8),
+        clear=np.array([12, 200, 255], np.uint8),
+        extras=EXTRAS,
+    )
+
+
+@pytest.fixture(scope="module")
+def textured() -> TexturedAsset:
+    return textured_asset()
+
+
+@pytest.fixture(scope="module")
+def textured_glb(textured) -> bytes:
+    return encode_glb(textured)
+
+
+def viewer_textures(gltf: dict, binary: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """Reference reader, as a viewer would rebuild the textures from the manifest alone:
+    (planes [3, P, P, 24], voxels [V, V, V, 24]) uint8."""
+    kiln = gltf["asset"]["extras"]["kiln"]
+
+    def pixels(texture: int) -> np.ndarray:
+        image = gltf["images"][gltf["textures"][texture]["source"]]
+        view = gltf["bufferViews"][image["bufferView"]]
+        raw = binary[view["byteOffset"] : view["byteOffset"] + view["byteLength"]]
+        return np.asarray(Image.open(io.BytesIO(raw)))
+
+    def tiles(image: np.ndarray, atlas: dict) -> list[np.ndarray]:
+        n, rows = atlas["tile"], atlas["rows"]
+        return [
+            image[(k % rows) * n : (k % rows + 1) * n, (k // rows) * n : (k // rows + 1) * n]
+            for k in range(atlas["tiles"])
+        ]
+
+    index = {name: c for c, name in enumerate(kiln["channels"])}
+    P, V = kiln["planes"]["resolution"], kiln["voxels"]["resolution"]
+    planes = np.zeros((3, P, P, 24), np.uint8)
+    for k, texture in enumerate(kiln["planes"]["textures"]):
+        for group, tile in zip(
+            kiln["groups"], tiles(pixels(texture), kiln["planes"]["atlas"]), strict=True
+        ):
+            for component, name in enumerate(group):
+                planes[k, ..., index[name]] = tile[..., component]
+    voxels = np.zeros((V, V, V, 24), np.uint8)
+    for group, texture in zip(kiln["groups"], kiln["voxels"]["textures"], strict=True):
+        for z, tile in enumerate(tiles(pixels(texture), kiln["voxels"]["atlas"])):
+            for component, name in enumerate(group):
+                voxels[z, ..., index[name]] = tile[..., component]
+    return planes, voxels
+
+
+def test_textured_decode_inverts_encode(textured, textured_glb):
+    back = decode_glb(textured_glb)
+    assert isinstance(back, TexturedAsset)
+    for name in ("vertices", "faces", "planes", "voxels", "clear"):
+        want, got = getattr(textured, name), getattr(back, name)
+        assert got.dtype == want.dtype, name
+        np.testing.assert_array_equal(got, want)
+    assert back.extras == EXTRAS
+
+
+def test_textured_layout(textured, textured_glb):
+    gltf, binary = split_glb(textured_glb)
+    assert gltf["scenes"][gltf["scene"]]["nodes"] == [0] and gltf["nodes"][0]["mesh"] == 0
+    (primitive,) = gltf["meshes"][0]["primitives"]
+    assert set(primitive["attributes"]) == {"POSITION", "COLOR_0"} and primitive["mode"] == 4
+    colour = gltf["accessors"][primitive["attributes"]["COLOR_0"]]
+    assert (colour["componentType"], colour["type"], colour["normalized"]) == (5121, "VEC3", True)
+    assert gltf["bufferViews"][colour["bufferView"]]["byteStride"] == 4
+    indices = gltf["accessors"][primitive["indices"]]
+    assert (indices["componentType"], indices["count"]) == (5125, 3 * len(textured.faces))
+    assert gltf["samplers"] == [
+        {"magFilter": 9729, "minFilter": 9729, "wrapS": 33071, "wrapT": 33071}
+    ]
+    assert [t["sampler"] for t in gltf["textures"]] == [0] * 9
+    assert [t["source"] for t in gltf["textures"]] == list(range(9))
+    for image in gltf["images"]:
+        view = gltf["bufferViews"][image["bufferView"]]
+        assert image["mimeType"] == "image/png" and "target" not in view
+        assert view["byteOffset"] % 4 == 0
+    kiln = gltf["asset"]["extras"]["kiln"]
+    assert kiln["format"] == "bog-triplane-sg" and kiln["lobes"] == 3
+    assert kiln["channels"] == list(CHANNEL_NAMES) and kiln["feature_scale"] == FEATURE_SCALE
+    assert kiln["groups"][0] == ["diffuse.r", "diffuse.g", "diffuse.b", "sg_mean_0.x"]
+    assert kiln["groups"][5] == ["sg_color_2.r", "sg_color_2.g", "sg_color_2.b", "sg_scale_2"]
+    assert kiln["decodings"] == DECODINGS
+    assert kiln["sharpness_range"] == [SHARPNESS_MIN, SHARPNESS_MAX]
+    assert kiln["planes"] == {
+        "resolution": 16,
+        "names": ["xy", "xz", "yz"],
+        "axes": [[0, 1], [0, 2], [1, 2]],
+        "textures": [0, 1, 2],
+        "atlas": {"tile": 16, "tiles": 6, "rows": 6, "columns": 1, "width": 16, "height": 96},
+    }
+    assert kiln["voxels"] == {
+        "resolution": 8,
+        "textures": [3, 4, 5, 6, 7, 8],
+        "atlas": {"tile": 8, "tiles": 8, "rows": 8, "columns": 1, "width": 8, "height": 64},
+    }
+    assert kiln["clear_color"] == [12, 200, 255]
+    assert kiln["bounds"]["min"] == textured.vertices.min(axis=0).tolist()
+    planes, voxels = viewer_textures(gltf, binary)
+    np.testing.assert_array_equal(planes, textured.planes)
+    np.testing.assert_array_equal(voxels, textured.voxels)
+
+
+def test_textured_colour_0_is_the_decoded_diffuse_at_the_vertices(textured, textured_glb):
+    gltf, binary = split_glb(textured_glb)
+    accessor = gltf["accessors"][gltf["meshes"][0]["primitives"][0]["attributes"]["COLOR_0"]]
+    view = gltf["bufferViews"][accessor["bufferView"]]
+    rows = np.frombuffer(binary, np.uint8, view["byteLength"], view["byteOffset"]).reshape(-1, 4)
+    z = jnp.asarray(contract(textured.vertices))
+    f = features(textured.planes, textured.voxels, z, byte_texel)
+    want = np.asarray(codes_from_features(f)["diffuse"]) * 255
+    assert np.abs(rows[:, :3].astype(float) - want).max() <= 0.5 + 1e-3
+    assert not rows[:, 3].any() and len(rows) == len(textured.vertices)
+
+
+def test_textured_encoding_is_deterministic_and_written_by_write_scene(textured, tmp_path):
+    copy = TexturedAsset(
+        textured.vertices.copy(),
+        textured.faces.copy(),
+        textured.planes.copy(),
+        textured.voxels.copy(),
+        textured.clear.copy(),
+        json.loads(json.dumps(textured.extras)),
+    )
+    glb = encode_glb(textured)
+    assert glb == encode_glb(copy)
+    sizes = write_scene(tmp_path, textured)
+    assert (tmp_path / "scene.glb").read_bytes() == glb
+    assert sizes == {"scene.glb": len(glb), "scene.glb.gz": len(gzip_bytes(glb))}
+
+
+def test_atlases_with_several_columns_round_trip():
+    tiles = np.random.default_rng(1).integers(0, 256, (7, 4, 4, 4), dtype=np.uint8)
+    atlas = _to_atlas(tiles, max_side=12)  # 3 tiles a column
+    assert atlas.shape == (12, 12, 4)
+    np.testing.assert_array_equal(atlas[4:8, 4:8], tiles[4])  # tile 4: column 1, row 1
+    assert not atlas[4:12, 8:12].any()  # tiles 7 and 8 of the last column are unused
+    np.testing.assert_array_equal(_from_atlas(atlas, 7, 4, max_side=12), tiles)
+
+
+def test_khronos_validator_reports_no_errors_or_warnings_on_textured(textured_glb, tmp_path):
+    path = tmp_path / "scene.glb"
+    path.write_bytes(textured_glb)
+    report = validate_or_skip(path)
+    issues = report["issues"]
+    assert (issues["numErrors"], issues["numWarnings"]) == (0, 0), messages(report, 1)
+    # Infos only: the textures no material uses, and atlases 16 x 96 and 8 x 64.
+    assert {m["code"] for m in issues["messages"]} <= {"UNUSED_OBJECT", "IMAGE_NPOT_DIMENSIONS"}
+    assert report["info"]["drawCallCount"] == 1
+
+
+def _with_kiln(glb: bytes, **changes) -> bytes:
+    gltf, binary = split_glb(glb)
+    gltf["asset"]["extras"]["kiln"].update(changes)
+    return join_glb(gltf, binary)
+
+
+def _with_image(glb: bytes, png: bytes) -> bytes:
+    gltf, binary = split_glb(glb)
+    gltf["bufferViews"].append({"buffer": 0, "byteOffset": len(binary), "byteLength": len(png)})
+    gltf["images"][0]["bufferView"] = len(gltf["bufferViews"]) - 1
+    binary += png
+    gltf["buffers"][0]["byteLength"] = len(binary)
+    return join_glb(gltf, binary)
+
+
+def _png_bytes(array: np.ndarray) -> bytes:
+    out = io.BytesIO()
+    Image.fromarray(array).save(out, format="PNG")
+    return out.getvalue()
+
+
+@pytest.mark.parametrize(
+    "make_bytes, match",
+    [
+        (lambda g: _with_kiln(g, feature_scale=2.0), "feature_scale"),
+        (lambda g: _with_kiln(g, planes=5), "not in Kiln's 'bog-triplane-sg'"),
+        (lambda g: _with_image(g, _png_bytes(np.zeros((8, 16, 4), np.uint8))), "expected"),
+        (lambda g: _with_image(g, _png_bytes(np.zeros((96, 16, 3), np.uint8))), "RGBA"),
+        (lambda g: _with_image(g, b"\x89PNG not really"), "readable PNG"),
+    ],
+    ids=["feature-scale", "malformed-manifest", "atlas-size", "rgb-image", "broken-png"],
+)
+def test_textured_bad_bytes_raise_value_error(textured_glb, make_bytes, match):
+    with pytest.raises(ValueError, match=match):
+        decode_glb(make_bytes(textured_glb))
+
+
+def test_textured_asset_refuses_bad_shapes(textured):
+    good = dict(vars(textured))
+    for name, value in [
+        ("planes", textured.planes[..., :23]),
+        ("planes", textured.planes[:, :8]),
+        ("voxels", textured.voxels[:4]),
+        ("voxels", textured.voxels.astype(np.float32)),
+        ("clear", np.zeros(4, np.uint8)),
+        ("faces", textured.faces[:, :2]),
+    ]:
+        with pytest.raises(ValueError, match=name):
+            TexturedAsset(**{**good, name: value})
+    empty = TexturedAsset(**{**good, "faces": np.zeros((0, 3), np.uint32)})
+    with pytest.raises(ValueError, match="no faces"):
+        encode_glb(empty)

@@ -9,6 +9,9 @@ from pipeline.checkpoints import DirectorySink
 from pipeline.config import preset
 from pipeline.density_training import train_density_field
 from pipeline.field_training import psnr
+from pipeline.opacity_colour import surface_colour
+from pipeline.opacity_depth import depth_map
+from pipeline.opacity_rendering import render_opacity_rays
 from pipeline.opacity_training import (
     opacity_model,
     render_opacity_image,
@@ -71,6 +74,7 @@ def test_grid_fits_and_its_opacities_become_binary(scene):
     points = origins + end["surface"][..., None] * dirs
     radius = np.linalg.norm(points[centre], axis=-1)
     assert np.median(np.abs(radius - 0.5)) < 3 * 4.0 / config.resolution
+    check_depth_map_against_the_renderer(result, proposal, cameras[3], config, hit)
     # The proposal levels were read, never trained or consumed.
     for a, b in zip(
         jax.tree_util.tree_leaves(before), jax.tree_util.tree_leaves(proposal), strict=True
@@ -102,3 +106,37 @@ def test_a_killed_run_resumes_to_the_same_grid(scene, tmp_path):
         strict=True,
     ):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+
+
+def check_depth_map_against_the_renderer(result, proposal, camera, config, hit):
+    """Fusion's depth maps (pipeline/opacity_depth.py): the z-depth of where each pixel-centre
+    ray enters the segment at which the renderer's composited weights first sum past 1/2.
+    (Voxels off the proposal's intervals are never composited and never trained, so marching
+    the whole ray densely would find arbitrary ones: the renderer is the reference.)"""
+    frozen = {"proposals": proposal["proposals"]}
+    depth = depth_map(result.params, frozen, result.specs, camera, chunk=256)
+    origins, dirs = camera_rays(camera)
+    out = render_opacity_rays(
+        result.params, frozen, result.specs, origins.reshape(-1, 3), dirs.reshape(-1, 3)
+    )
+    passed = np.cumsum(np.asarray(out["weights"]), axis=-1) > 0.5
+    edges = np.asarray(out["t_edges"])
+    first = np.argmax(passed, axis=-1)
+    rows = np.arange(len(first))
+    low, high = edges[rows, first], edges[rows, first + 1]
+    entry = (depth / (dirs @ camera.forward)).ravel()
+    finite = np.isfinite(entry)
+    assert np.array_equal(finite, passed.any(axis=-1))
+    assert finite.reshape(hit.shape)[hit].mean() > 0.8  # the sphere's pixels see its surface
+    assert np.all(entry[finite] >= low[finite] - 1e-4)
+    assert np.all(entry[finite] <= high[finite] + 1e-4)
+    entry = entry.reshape(hit.shape)
+    rendered = render_opacity_image(result.params, proposal, result.specs, config, camera, 1)
+    # The grid's colour at those surface points (pipeline/opacity_colour.py, the "mesh with the
+    # field's appearance" row) is close to what the volume render composited there: with
+    # opacities near binary, the surface voxel's colour dominates the pixel's.
+    origins, _ = camera_rays(camera)
+    seen = np.isfinite(entry) & hit
+    points = origins[seen] + entry[seen][:, None] * dirs[seen]
+    colour = surface_colour(result.params, result.specs.field, points, dirs[seen])
+    assert psnr(colour, rendered["rgb"][seen]) > 20.0

@@ -14,8 +14,11 @@ from pipeline.volumetric_fusion import (
     carved,
     empty_volume,
     extract_mesh,
+    fuse_blocks,
     fuse_depth_maps,
     integrate_view,
+    merge_volumes,
+    touched_by_views,
 )
 from tests.pipeline.fusion_scenes import depth_maps, orbit, sphere
 
@@ -244,6 +247,29 @@ def test_integrate_view_adds_one_view_in_place(fused_sphere):
     integrate_view(single, depths[0], cameras[0])
     assert single.band_votes.max() == 1 and (single.weight > 0).sum() > 2000
     assert not single.free_votes.any()  # free votes come after all band votes
+
+
+def test_fusing_disjoint_block_subsets_and_merging_equals_the_whole_fusion(fused_sphere):
+    cameras, depths, whole = fused_sphere
+    blocks, touched = touched_by_views(depths, cameras, UNIT_GRID)
+    assert np.array_equal(blocks, whole.blocks)
+    # Three interleaved shards, as Ray tasks would get them.
+    parts = [fuse_blocks(depths, cameras, UNIT_GRID, blocks[k::3], touched) for k in range(3)]
+    merged = merge_volumes(parts[::-1])
+    for name in ("blocks", "weighted_sum", "weight", "band_votes", "free_votes"):
+        assert np.array_equal(getattr(merged, name), getattr(whole, name)), name
+    with pytest.raises(InputError, match="share blocks"):
+        merge_volumes([parts[0], parts[0]])
+
+
+def test_a_view_that_saw_no_surface_bands_nothing_and_still_carves(fused_sphere):
+    cameras, depths, whole = fused_sphere
+    assert len(touched_blocks(np.full_like(depths[0], np.inf), cameras[0], UNIT_GRID, 0.1)) == 0
+    # A view that saw nothing but free space: no band votes of its own, free votes on the rest.
+    blank = [np.full_like(depths[0], np.inf)] + list(depths[1:])
+    volume = fuse_depth_maps(blank, cameras, UNIT_GRID)
+    assert len(volume.blocks) > 0 and volume.band_votes.sum() < whole.band_votes.sum()
+    assert volume.free_votes.sum() > whole.free_votes.sum()
 
 
 def test_progress_reports_each_view_of_the_three_passes():

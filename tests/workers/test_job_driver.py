@@ -3,7 +3,9 @@
 The end-to-end job trains on a small masked sphere (RGBA images and a transforms.json), whose
 field learns quickly enough at `tiny` for held-out PSNR to mean something. Its field stage is
 interrupted once by a TransientError after its first checkpoint: Ray retries the task, and the
-retry resumes from that checkpoint.
+retry resumes from that checkpoint. The job is run once for the session (`sphere_job` in
+tests/conftest.py: `kiln reconstruct`, whose test reads the same job, calls `run_job`); this
+module checks what `run_job` returned and reported, and reruns it on a copy of its store.
 """
 
 import functools
@@ -32,6 +34,8 @@ from pipeline.rays import camera_rays
 from pipeline.reference_renderer import render_views
 from pipeline.scene_normalization import SceneTransform
 from pipeline.sdf_training import psnr
+from pipeline.textured_asset import TexturedAsset
+from tests.conftest import copy_job
 from tests.gltf_validator import validate_or_skip
 from workers import stage_manifest
 from workers.directory_store import DirectoryStore
@@ -76,6 +80,8 @@ SETTINGS = [
     "appearance.batch_pixels=1024",
     "appearance.log_every=100",
 ]
+# The same job as `kiln reconstruct` arguments (tests/conftest.py, `sphere_job`).
+CLI_SETTINGS = ["--preset", "tiny", *(arg for setting in SETTINGS for arg in ("--set", setting))]
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -142,21 +148,16 @@ def statuses(result) -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def job(tmp_path_factory):
-    root = tmp_path_factory.mktemp("driver")
-    dataset = write_sphere_dataset(root / "sphere")
-    store = DirectoryStore(root / "store")
-    config = resolve("tiny", assignments=SETTINGS)
-    upload_source(store, JOB, dataset)
-    events = []
-    stages = with_stage("bakedsdf", "field", functools.partial(interrupted_once, root / "marker"))
-    result = run_job(store.url, JOB, config, events.append, stages=stages)
+def job(sphere_job, tmp_path_factory):
+    """The session's sphere job (its field interrupted once), in a store of this module's own:
+    the tests below rerun it, corrupt an output and add BOG's stages."""
+    store = DirectoryStore(copy_job(sphere_job["out"], tmp_path_factory.mktemp("store")))
     return {
         "store": store,
-        "config": config,
-        "dataset": dataset,
-        "result": result,
-        "events": events,
+        "config": sphere_job["config"],
+        "dataset": sphere_job["dataset"],
+        "result": sphere_job["result"],
+        "events": sphere_job["events"],
     }
 
 
@@ -165,6 +166,7 @@ def job_file(store, relative) -> Path:
 
 
 def test_job_runs_every_stage(job):
+    assert job["config"] == resolve("tiny", assignments=SETTINGS)
     result = job["result"]
     assert result.status == "succeeded" and result.error is None
     assert statuses(result) == dict.fromkeys(BUILT, "ran")
@@ -351,45 +353,88 @@ def test_a_corrupted_output_reruns_its_stage_only(job):
     assert "input/images/view_03.png does not match its checksum" in log
 
 
-# BOG's two field stages, small enough for a test: each pixel is 16 sub-rays in training.
+# BOG's every stage, small enough for a test (the views are 40 x 40 pixels): each pixel is 16
+# sub-rays in training; the fused grid is 128^3 in contracted space, the volume textures 64^2
+# and 16^3.
 BOG_SETTINGS = {
     "method": "bog",
     "proposal": {"steps": 120, "batch_rays": 256, "checkpoint_every": 60, "log_every": 60},
     "opacity_field": {
-        "steps": 60,
+        "steps": 150,
         "batch_rays": 32,
-        "checkpoint_every": 30,
-        "log_every": 30,
+        "checkpoint_every": 75,
+        "log_every": 75,
         "eval_subrays": 1,
     },
+    "fusion": {"resolution": 128, "views_per_task": 6},
+    "appearance": {"triplane_resolution": 64, "voxel_resolution": 16},
 }
+BOG_STAGES = ("proposal", "field", "grid", "mesh", "simplify", "appearance", "export", "evaluate")
 
 
-def test_bog_trains_its_proposal_and_field_and_stops_at_the_stages_not_built(job):
-    """Ingest and poses are reused; the proposal stage and the opacity grid run; the job ends
-    `incomplete`, naming the stages not built and running nothing that needs them."""
+@pytest.fixture(scope="module")
+def bog(job):
     config = apply_overrides(job["config"], BOG_SETTINGS)
-    result = run_job(job["store"].url, JOB, config)
-    assert result.status == "incomplete" and result.error is None
+    return config, run_job(job["store"].url, JOB, config)
+
+
+def test_bog_runs_every_stage_to_a_textured_scene(job, bog):
+    """Ingest and poses are reused; the proposal stage, the opacity grid, its fused surface,
+    decimation and culling, the triplane + voxel appearance, export and evaluation run."""
+    config, result = bog
+    assert result.status == "succeeded" and result.error is None, result.error
     status = statuses(result)
     assert status["ingest"] == status["poses"] == "cached"
-    assert status["proposal"] == status["field"] == "ran"
-    assert result.not_built == ("grid", "mesh", "appearance")
-    assert status["simplify"] == status["export"] == status["evaluate"] == "blocked"
-    field_figures = result.figures["field"]
-    assert field_figures["steps"] == 60 and "not built yet" in field_figures["note"]
-    assert 0.0 <= field_figures["undecided_weight_share"] <= 1.0
-    # Both beat a constant grey image on the held-out view.
+    assert all(status[stage] == "ran" for stage in BOG_STAGES), status
+    assert result.not_built == () and result.not_produced == ()
+    figures = result.figures
+    assert 0.0 <= figures["field"]["undecided_weight_share"] <= 1.0
+    # Each training view's surface: the sphere covers 12.6 % of the pixels.
+    grid = figures["grid"]
+    assert grid["views"] == figures["field"]["train_views"]
+    assert 0.04 < grid["surface_share"] < 0.2, grid
+    assert figures["mesh"]["faces"] > 200 and figures["mesh"]["voxels_observed"] > 0
+    assert figures["simplify"]["faces_decimated"] < figures["mesh"]["faces"]
+    assert figures["appearance"]["model"] == "triplane"
+    # Both fields beat a constant grey image on the held-out view, and so does the export.
     dataset = load_dataset(job["dataset"], config.data)
     grey = np.mean(
         [psnr(np.full_like(dataset.images[i], 0.5), dataset.images[i]) for i in dataset.test]
     )
-    assert result.figures["proposal"]["heldout_psnr"] > grey + 3.0
-    assert field_figures["heldout_psnr"] > grey + 3.0
-    for key in ("proposal/params.npz", "field/params.npz", "field/heldout/images_view_00.png"):
-        assert job_file(job["store"], key).is_file(), key
+    assert figures["proposal"]["heldout_psnr"] > grey + 3.0
+    assert figures["field"]["heldout_psnr"] > grey + 3.0
+    assert figures["evaluate"]["mesh_8bit_psnr"] > grey + 3.0
+    assert abs(figures["evaluate"]["quantisation_cost_db"]) < 0.5
     timings = {row["stage"]: row for row in result.timings["stages"]}
-    assert timings["field"]["wall_s"] > 0 and timings["proposal"]["wall_s"] > 0
+    assert all(timings[stage]["wall_s"] > 0 for stage in BOG_STAGES)
+
+
+def test_bog_fuses_the_photographed_sphere(job, bog):
+    store = job["store"]
+    with np.load(job_file(store, "mesh/mesh.npz")) as mesh:
+        vertices = mesh["vertices"]
+    transform = SceneTransform.from_dict(
+        json.loads(job_file(store, "field/field.json").read_text())["transform"]
+    )
+    radius = np.linalg.norm(transform.to_world(vertices), axis=1)
+    voxel = 4.0 / BOG_SETTINGS["fusion"]["resolution"] / transform.scale
+    # 150 steps of a 40 x 40-pixel opacity grid, not yet binary: its median-depth surface lies
+    # about two voxels inside the sphere (measured: radius 0.34 / 0.43 / 0.51 at the 10th /
+    # 50th / 90th percentile), with a few floaters outside.
+    assert abs(np.median(radius) - 0.5) < 3 * voxel, np.percentile(radius, [10, 50, 90])
+    assert np.mean(np.abs(radius - 0.5) < 3 * voxel) > 0.6, np.percentile(radius, [10, 50, 90])
+
+
+def test_bog_exports_a_textured_glb_that_validates(job, bog):
+    store = job["store"]
+    glb = job_file(store, "export/scene.glb")
+    report = validate_or_skip(glb)
+    assert report["issues"]["numErrors"] == 0 and report["issues"]["numWarnings"] == 0
+    asset = decode_glb(glb.read_bytes())
+    assert isinstance(asset, TexturedAsset)
+    assert asset.planes.shape == (3, 64, 64, 24) and asset.voxels.shape == (16, 16, 16, 24)
+    assert len(asset.faces) == bog[1].figures["simplify"]["faces"]
+    assert len(asset.extras["cameras"]) == bog[1].figures["field"]["train_views"]
 
 
 def write_photos(folder: Path, count: int) -> Path:
@@ -401,12 +446,9 @@ def write_photos(folder: Path, count: int) -> Path:
     return folder
 
 
-def test_photos_go_through_ingest_and_colmap(tmp_path):
-    from pipeline.sample_scene import write_sample
-
-    write_sample(tmp_path / "sample", views=24, width=320, height=240, supersample=1)
+def test_photos_go_through_ingest_and_colmap(sample_photos, tmp_path):
     store = DirectoryStore(tmp_path / "store")
-    upload_source(store, "photos", tmp_path / "sample" / "images")
+    upload_source(store, "photos", sample_photos / "images")
     result = run_job(store.url, "photos", resolve("tiny"), stages=METHODS["bakedsdf"][:2])
     assert result.status == "succeeded", result.error
     poses = result.figures["poses"]

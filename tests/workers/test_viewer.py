@@ -2,7 +2,8 @@
 
 The scene is the bundled sample's ground-truth mesh with per-vertex 8-bit spherical Gaussians
 (pipeline/sample_asset.py), exported and read back as the viewer reads it. Screenshots of every
-comparison go to the shots folder (tests/conftest.py).
+comparison go to the shots folder (tests/conftest.py). Model B (triplane + voxel textures) is
+in test_viewer_textures.py.
 """
 
 from __future__ import annotations
@@ -139,9 +140,11 @@ def test_viewer_jumps_to_a_training_camera_by_name(scene, viewer):
     assert names == [f"orbit_{k:03d}" for k in range(4)]
 
 
-def plain_gltf() -> bytes:
-    """A valid GLB that Kiln did not write (no asset.extras.kiln)."""
-    document = json.dumps({"asset": {"version": "2.0"}, "scenes": [{"nodes": []}]}).encode()
+def plain_gltf(kiln: dict | None = None) -> bytes:
+    """A valid GLB with `kiln` as its asset.extras.kiln; by default none: one Kiln did not
+    write."""
+    asset = {"version": "2.0", **({"extras": {"kiln": kiln}} if kiln else {})}
+    document = json.dumps({"asset": asset, "scenes": [{"nodes": []}]}).encode()
     document += b" " * (-len(document) % 4)
     chunk = len(document).to_bytes(4, "little") + b"JSON" + document
     return b"glTF" + (2).to_bytes(4, "little") + (12 + len(chunk)).to_bytes(4, "little") + chunk
@@ -152,15 +155,17 @@ def plain_gltf() -> bytes:
     [
         ("nothing.glb.gz", None, "HTTP 404"),
         ("garbage.glb", b"this is not a scene" * 10, "not a GLB"),
-        ("plain.glb", "plain", "was not written by Kiln"),
+        ("plain.glb", plain_gltf(), "was not written by Kiln"),
+        ("unknown.glb", plain_gltf({"format": "nerf-mlp"}), '"nerf-mlp" is not one this viewer'),
     ],
+    ids=["missing", "garbage", "not-kiln", "unknown-format"],
 )
 def test_a_scene_it_cannot_draw_is_an_error_on_the_page(
     scene, chromium_executable, shots_dir, name, payload, message
 ):
     _, _, folder = scene
     if payload is not None:
-        (folder / name).write_bytes(plain_gltf() if payload == "plain" else payload)
+        (folder / name).write_bytes(payload)
     with serve_folder(folder) as url, Chromium(WIDTH, HEIGHT, chromium_executable) as browser:
         page = browser.open(f"{url}/viewer/index.html?scene=../{name}&loop=0")
         with pytest.raises(BrowserError, match=message):
@@ -181,7 +186,8 @@ def test_the_interactive_page_renders_and_reports_frame_time(scene, chromium_exe
             "document.getElementById('hud').textContent"
         )
         page.screenshot(shots_dir / "viewer_interactive.png")
-    assert "TAA" in hud and "faces" in hud and "orbit_001" in hud
+    assert "TAA" in hud and "faces" in hud and "orbit_001" in hud and "model A" in hud
+    assert "MB on the GPU" in hud
 
 
 def test_mouse_and_keys_move_the_camera_and_switch_modes(scene, chromium_executable):

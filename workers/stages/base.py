@@ -25,7 +25,8 @@ class Stage:
     needs: stages whose outputs it reads (or `upload`, the job's input); they run first, and a
         change to their outputs makes this stage's outputs stale.
     config_sections: the top-level config values it reads; a change re-runs it.
-    cpus: CPUs per task, or None for all of one node's (COLMAP's threads, JAX on CPU).
+    cpus: CPUs per task, or None for all of one node's (COLMAP's threads, JAX on CPU); 0 for a
+        stage that fans out Ray tasks and mostly waits on them.
     gpus: one GPU per task where the cluster has GPUs.
     version: bump when the stage's outputs change meaning, so old ones are not reused.
     """

@@ -4,7 +4,8 @@ Rows, each PSNR / SSIM / LPIPS (AlexNet) averaged over the held-out photos:
   field              the field's own volume renders (the field stage's `field/heldout/`)
   mesh_field_colour  the simplified mesh, coloured by the field at each pixel's surface point
                      and view direction (the mesh with the field's offline appearance)
-  mesh_realtime      the mesh with the fitted spherical Gaussians, unquantised codes
+  mesh_realtime      the mesh with the fitted real-time appearance (per-vertex SGs or BOG's
+                     volume textures), before 8-bit rounding
   mesh_8bit          the exported file read back (pipeline/gltf_export.decode_glb) and drawn
                      by the reference renderer (pipeline/reference_renderer.py)
 Writes report/metrics.json (the table, sizes, per-view scores) and evaluate/<view>.png (the
@@ -15,28 +16,30 @@ from __future__ import annotations
 
 import io
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from PIL import Image
 
 from pipeline.appearance_fitting import codes as params_codes
 from pipeline.config import ReconstructionConfig
-from pipeline.field_colour import surface_colour
 from pipeline.gltf_export import decode_glb
 from pipeline.image_metrics import psnr, ssim
 from pipeline.lpips import lpips
 from pipeline.rasteriser import interpolate, rasterise
 from pipeline.raycast import RayCaster
 from pipeline.rays import camera_rays
-from pipeline.reference_renderer import shade_codes, shade_raster
+from pipeline.reference_renderer import shade_codes, shade_raster, shade_texels
 from pipeline.spherical_gaussians import KEYS
 from workers.artifact_store import ArtifactStore
 from workers.stage_manifest import job_key
+from workers.stages.appearance import fitted_model
 from workers.stages.export import load_asset
 from workers.stages.field import flat_stem, load_job_dataset, png_bytes
-from workers.stages.grid import load_trained_field
+from workers.stages.field_colours import load_field_colours
 
 FOLDER = "evaluate"
 ROWS = ("field", "mesh_field_colour", "mesh_realtime", "mesh_8bit")
@@ -48,15 +51,13 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
     if len(dataset.test) == 0:
         store.put_json(job_key(job_id, "report/metrics.json"), {"heldout_views": 0})
         return {"heldout_views": 0, "note": "no held-out views (data.holdout_every = 0)"}
-    params, specs, _ = load_trained_field(store, job_id, config)
+    colours = load_field_colours(store, job_id, config)
     asset = load_asset(store, job_id)
     exported = decode_glb(store.get_bytes(job_key(job_id, "export/scene.glb")))
-    stored = store.get_arrays(job_key(job_id, "appearance/params.npz"))
-    fitted = {key: jnp.asarray(value) for key, value in stored.items()}
-    unquantised = {k: np.asarray(v) for k, v in params_codes(fitted, quantised=False).items()}
-    clear = unquantised.pop("clear")
+    realtime = _unquantised_renderer(store, job_id, asset)
     caster = RayCaster(asset.vertices, asset.faces.astype(np.int32))
     exported_caster = RayCaster(exported.vertices, exported.faces.astype(np.int32))
+    clear = asset.clear.astype(np.float32) / 255.0
 
     scores: dict[str, list[dict]] = {row: [] for row in ROWS}
     for done, index in enumerate(dataset.test, start=1):
@@ -64,10 +65,8 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
         raster = rasterise(caster, camera)
         renders = {
             "field": _stored_render(store, job_id, name),
-            "mesh_field_colour": _field_coloured(params, specs, asset, raster, camera, clear),
-            "mesh_realtime": shade_codes(
-                {k: unquantised[k] for k in KEYS}, asset.faces, asset.near, clear, raster, camera
-            ),
+            "mesh_field_colour": _field_coloured(colours, asset, raster, camera, clear),
+            "mesh_realtime": realtime(raster, camera),
             "mesh_8bit": shade_raster(exported, rasterise(exported_caster, camera), camera),
         }
         store.put_bytes(
@@ -100,21 +99,50 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
     }
 
 
+def _unquantised_renderer(store: ArtifactStore, job_id: str, asset) -> Callable:
+    """`render(raster, camera)` of the fitted appearance before 8-bit rounding: the logits of
+    `appearance/params.npz` through their sigmoid, per-vertex codes or volume textures."""
+    stored = store.get_arrays(job_key(job_id, "appearance/params.npz"))
+    clear = np.asarray(jax.nn.sigmoid(stored["clear"]))
+    if fitted_model(store, job_id) == "triplane":
+
+        def textured(raster, camera):
+            return shade_texels(
+                stored["planes"],
+                stored["voxels"],
+                jax.nn.sigmoid,
+                asset.vertices,
+                asset.faces,
+                clear,
+                raster,
+                camera,
+            )
+
+        return textured
+    fitted = {key: jnp.asarray(stored[key]) for key in KEYS}
+    codes = {k: np.asarray(v) for k, v in params_codes(fitted, quantised=False).items()}
+
+    def per_vertex(raster, camera):
+        return shade_codes(codes, asset.faces, asset.near, clear, raster, camera)
+
+    return per_vertex
+
+
 def _stored_render(store: ArtifactStore, job_id: str, name: str) -> np.ndarray:
     data = store.get_bytes(job_key(job_id, f"field/heldout/{flat_stem(name)}.png"))
     with Image.open(io.BytesIO(data)) as image:
         return np.asarray(image.convert("RGB"), np.float32) / 255.0
 
 
-def _field_coloured(params, specs, asset, raster, camera, clear) -> np.ndarray:
+def _field_coloured(colours, asset, raster, camera, clear) -> np.ndarray:
     """The mesh drawn with the field's colour at each pixel's surface point."""
     _, dirs = camera_rays(camera)
     points = interpolate(raster, asset.faces.astype(np.int64), asset.vertices)
     covered = raster.covered.ravel()
     image = np.broadcast_to(np.asarray(clear, np.float32), (covered.size, 3)).copy()
     if covered.any():
-        image[covered] = surface_colour(
-            params, specs, points.reshape(-1, 3)[covered], dirs.reshape(-1, 3)[covered]
+        image[covered] = colours.surface(
+            points.reshape(-1, 3)[covered], dirs.reshape(-1, 3)[covered]
         )
     return image.reshape(camera.height, camera.width, 3)
 

@@ -7,8 +7,7 @@ proposal levels, 16 sub-rays per pixel (checkpoints in `field/checkpoints/`). Wr
   field/heldout/*.png  supersampled renders of the held-out views (`eval_subrays` per pixel)
 Figures: steps, resumed_from, train_psnr, heldout_psnr (dB), per-view PSNR, rays_per_s
 (sub-rays), undecided_weight_share (of the held-out renders' composited weight, the share from
-voxels with 0.05 < alpha < 0.95: how binary the opacities are), and a note that BOG's later
-stages are not built yet.
+voxels with 0.05 < alpha < 0.95: how binary the opacities are).
 """
 
 from __future__ import annotations
@@ -16,11 +15,18 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
+import jax
 import numpy as np
 
-from pipeline.checkpoints import to_bytes
+from pipeline.checkpoints import from_bytes, to_bytes
 from pipeline.config import ReconstructionConfig
-from pipeline.opacity_training import render_opacity_image, train_opacity_field
+from pipeline.opacity_field import init_opacity_field
+from pipeline.opacity_rendering import OpacitySpecs
+from pipeline.opacity_training import (
+    build_opacity_specs,
+    render_opacity_image,
+    train_opacity_field,
+)
 from pipeline.ray_batches import pixel_set
 from workers.artifact_store import ArtifactStore
 from workers.stage_manifest import SCRATCH, job_key
@@ -34,8 +40,6 @@ from workers.stages.field import (
     say,
 )
 from workers.stages.proposal import load_proposal
-
-NOTE = "BOG's fusion, meshing and appearance stages are not built yet"
 
 
 def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progress) -> dict:
@@ -80,5 +84,19 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
         "undecided_weight_share": weights["undecided"] / weights["acc"] if weights["acc"] else None,
         "rays_per_s": float(np.mean([h.rays_per_s for h in history])) if history else None,
         "background": None if background is None else config.data.background,
-        "note": NOTE,
     }
+
+
+def load_opacity_field(
+    store: ArtifactStore, job_id: str, config: ReconstructionConfig
+) -> tuple[dict, dict, OpacitySpecs, dict]:
+    """(params, frozen {"proposals"}, specs, field.json) of the job's trained opacity grid."""
+    description = store.get_json(job_key(job_id, f"{FOLDER}/field.json"))
+    background = description["background"]
+    specs = build_opacity_specs(
+        config.opacity_field, config.proposal, None if background is None else tuple(background)
+    )
+    template = init_opacity_field(jax.random.PRNGKey(0), specs.field)
+    _, params = from_bytes(template, store.get_bytes(job_key(job_id, f"{FOLDER}/params.npz")))
+    frozen = {"proposals": load_proposal(store, job_id, config)["proposals"]}
+    return params, frozen, specs, description
