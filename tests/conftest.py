@@ -5,12 +5,7 @@ lego). Tests that need one skip cleanly when it is unset, and fail under CI=true
 dataset is a broken set-up, not a reason to skip.
 """
 
-import contextlib
-import functools
-import io
-import json
 import os
-import shutil
 from collections.abc import Iterator
 from pathlib import Path
 from typing import NoReturn
@@ -58,85 +53,6 @@ def shots_dir() -> Path:
     path = Path(os.environ.get("KILN_SHOTS_DIR", "test-shots"))
     path.mkdir(parents=True, exist_ok=True)
     return path
-
-
-@pytest.fixture(scope="session")
-def sample_photos(tmp_path_factory) -> Path:
-    """The bundled sample at 24 views of 320 x 240, one ray a pixel (`images/`, `transforms.json`
-    ...), rendered once for the session (about 10 s): read only. The end-to-end job and the
-    driver's COLMAP test upload its photos."""
-    from pipeline.sample_scene import write_sample
-
-    folder = tmp_path_factory.mktemp("sample-24")
-    write_sample(folder, views=24, width=320, height=240, supersample=1)
-    return folder
-
-
-@pytest.fixture(scope="session")
-def sphere_job(tmp_path_factory) -> dict:
-    """The whole tiny BakedSDF job on the masked sphere (tests/workers/test_job_driver.py), run
-    once for the session: through `kiln reconstruct --json` on a local Ray (2 CPUs), with the
-    field stage failing once with a TransientError after its first checkpoint (Ray retries the
-    task, and the retry resumes from that checkpoint).
-
-    tests/services/test_cli_reconstruct.py checks what the command printed and returned;
-    tests/workers/test_job_driver.py what `run_job` (which the command calls) returned and
-    reported. Returns {"code", "summary" (the --json object), "out" (the --out folder),
-    "dataset", "config" (the config `run_job` got), "result" (its JobResult), "events" (its
-    progress events)}. The job is read only: a test that reruns or changes it works on a copy
-    (`copy_job`)."""
-    import ray
-
-    import workers.job_driver
-    from services.cli.main import main
-    from tests.workers import test_job_driver as driver
-
-    root = tmp_path_factory.mktemp("sphere-job")
-    dataset = driver.write_sphere_dataset(root / "sphere")
-    out = root / "out"
-    seen: dict = {"events": []}
-    run_job = workers.job_driver.run_job
-
-    def interrupted_run_job(store_url, job_id, config, on_progress=None, *, stages=None):
-        assert stages is None, "kiln reconstruct runs the method's own stages"
-
-        def progress(event):
-            seen["events"].append(event)
-            if on_progress is not None:
-                on_progress(event)
-
-        field = functools.partial(driver.interrupted_once, root / "marker")
-        seen["config"] = config
-        seen["result"] = run_job(
-            store_url,
-            job_id,
-            config,
-            progress,
-            stages=driver.with_stage(config.method, "field", field),
-        )
-        return seen["result"]
-
-    # The test modules start their own Ray (once each); this job gets one of its own.
-    started = not ray.is_initialized()
-    if started:
-        driver.start_local_ray(tmp_path_factory)
-    try:
-        stdout = io.StringIO()
-        with pytest.MonkeyPatch.context() as patch, contextlib.redirect_stdout(stdout):
-            patch.setattr(workers.job_driver, "run_job", interrupted_run_job)
-            args = ["reconstruct", str(dataset), "--out", str(out), "--json", *driver.CLI_SETTINGS]
-            code = main(args)
-    finally:
-        if started:
-            ray.shutdown()
-    summary = json.loads(stdout.getvalue().strip().splitlines()[-1])
-    return {"code": code, "summary": summary, "out": out, "dataset": dataset, **seen}
-
-
-def copy_job(out: Path, folder: Path) -> Path:
-    """A copy at `folder` of a job's artifact folder (`sphere_job`'s "out"), to rerun or change."""
-    shutil.copytree(out, folder, dirs_exist_ok=True)
-    return folder
 
 
 # S3 for tests: moto's server on 127.0.0.1, in an environment where boto3 and urllib talk to

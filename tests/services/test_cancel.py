@@ -10,6 +10,7 @@ from pathlib import Path
 
 from fastapi.testclient import TestClient
 
+from pipeline.sample_scene import write_sample
 from services.api.app import create_app
 from tests.services.test_api import auth, keys, make_settings, new_job, put_files
 
@@ -31,20 +32,19 @@ def kiln_processes() -> dict[int, str]:
     return found
 
 
-def test_cancel_during_field_training_stops_all_of_the_jobs_work(sample_photos, tmp_path):
-    # The session's sample (tests/conftest.py) as a NeRF dataset: its photos and true cameras.
+def test_cancel_during_field_training_stops_all_of_the_jobs_work(tmp_path):
+    sample = write_sample(tmp_path / "sample", views=8, width=96, height=72, supersample=1)
     # Uploads keep file names only, so the frames name their images without the folder.
-    transforms = json.loads((sample_photos / "transforms.json").read_text())
+    transforms = json.loads((sample.out_dir / "transforms.json").read_text())
     for frame in transforms["frames"]:
         frame["file_path"] = Path(frame["file_path"]).name
     files = {"transforms.json": json.dumps(transforms).encode()}
-    files |= {p.name: p.read_bytes() for p in sorted((sample_photos / "images").iterdir())}
+    files |= {p.name: p.read_bytes() for p in sample.image_paths}
     settings = make_settings(tmp_path)
     token, _, _ = keys(settings)
     before = set(kiln_processes())
     with TestClient(create_app(settings)) as client:
-        # A report at every step: the field is seen training right after its first step.
-        job = new_job(client, token, overrides=["field.steps=100000", "field.log_every=1"])
+        job = new_job(client, token, overrides=["field.steps=100000"])
         assert put_files(client, token, job["id"], files).status_code == 200
         assert client.post(f"/v1/jobs/{job['id']}/commit", headers=auth(token)).status_code == 200
         deadline = time.monotonic() + 240

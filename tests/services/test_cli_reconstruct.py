@@ -1,10 +1,11 @@
 """`kiln reconstruct` on a real local Ray: a small NeRF dataset (transforms.json) at `tiny`.
 
-The first run is the session's sphere job (`sphere_job` in tests/conftest.py): the job driver
-test's dataset and settings, run once through this command, whose driver test reads the same
-job. The rerun works on a copy of its artifact folder.
+The dataset and settings are the job driver test's, so the field's compilation is shared.
 """
 
+import contextlib
+import io
+import json
 import math
 
 import numpy as np
@@ -14,9 +15,9 @@ from PIL import Image
 
 from services.cli.main import main
 from services.cli.reconstruct import default_job_id
-from tests.conftest import copy_job
-from tests.workers.test_job_driver import CLI_SETTINGS as FAST
-from tests.workers.test_job_driver import start_local_ray
+from tests.workers.test_job_driver import SETTINGS, start_local_ray, write_sphere_dataset
+
+FAST = ["--preset", "tiny", *(arg for setting in SETTINGS for arg in ("--set", setting))]
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -27,14 +28,17 @@ def local_ray(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def dataset(sphere_job):
-    return sphere_job["dataset"]
+def dataset(tmp_path_factory):
+    return write_sphere_dataset(tmp_path_factory.mktemp("cli") / "sphere")
 
 
 @pytest.fixture(scope="module")
-def first_run(sphere_job):
-    """(exit status, the --json summary, the --out folder) of the first run."""
-    return sphere_job["code"], sphere_job["summary"], sphere_job["out"]
+def first_run(dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("out")
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        code = main(["reconstruct", str(dataset), "--out", str(out), "--json", *FAST])
+    return code, json.loads(stdout.getvalue().strip().splitlines()[-1]), out
 
 
 def test_json_summary(first_run):
@@ -51,11 +55,8 @@ def test_json_summary(first_run):
     assert (job / "report" / "metrics.json").is_file()
 
 
-def test_rerun_prints_the_time_table_from_cached_stages(
-    first_run, dataset, tmp_path_factory, capsys
-):
-    # A folder name as short as the first run's: the scene's path is printed on one line.
-    out = copy_job(first_run[2], tmp_path_factory.mktemp("out"))
+def test_rerun_prints_the_time_table_from_cached_stages(first_run, dataset, capsys):
+    _, _, out = first_run
     assert main(["reconstruct", str(dataset), "--out", str(out), *FAST]) == 0
     text = " ".join(capsys.readouterr().out.split())
     for expected in ("time per stage", "cached", "BOG h", "Table 10", "60.1", "held-out PSNR"):

@@ -1,8 +1,8 @@
 """One whole job over real HTTP: uvicorn on 127.0.0.1 with its dispatcher, the bundled sample
 uploaded in chunks (one chunk dropped and sent again after the status call, one sent twice),
-committed, run at `tiny` (smaller still: `OVERRIDES`) by a real driver process on a local Ray,
-the glb downloaded, and the checksums compared end to end. The dashboard's test reads the same
-finished job in headless Chromium. One real job for the module: about 1.5 minutes on 2 cores."""
+committed, run at `tiny` by a real driver process on a local Ray, the glb downloaded, and the
+checksums compared end to end. The dashboard's test reads the same finished job in headless
+Chromium. One real job for the module: about 2-3 minutes on 2 cores."""
 
 import gzip
 import hashlib
@@ -26,19 +26,6 @@ from workers.stage_timings import format_bytes, format_seconds
 
 JOB_TIMEOUT_S = 600
 DROPPED, REPEATED = ("view_000.jpg", 1), ("view_001.jpg", 0)  # (photo, chunk index)
-# `tiny`, smaller where nothing here depends on quality (the tests check the protocol, every
-# stage's row, the checksums and the dashboard's numbers, not the scene): 80 x 60 training
-# images, one held-out view (the first), 50 field and appearance steps (curves of 2 points) and
-# a 64^3 grid.
-OVERRIDES = [
-    "data.downscale=4",
-    "data.holdout_every=100",
-    "field.steps=50",
-    "field.log_every=25",
-    "mesh.resolution=64",
-    "appearance.steps=50",
-    "appearance.log_every=25",
-]
 
 
 @pytest.fixture(scope="module")
@@ -68,15 +55,19 @@ def chunks_of(data: bytes, size: int) -> list[bytes]:
 
 
 @pytest.fixture(scope="module")
-def finished(service, sample_photos):
+def finished(service, tmp_path_factory):
     """The sample through the whole protocol; what each step answered, for the tests."""
+    from pipeline.sample_scene import write_sample
+
     url, token, _ = service
-    photos = {p.name: p.read_bytes() for p in sorted((sample_photos / "images").iterdir())}
+    sample = tmp_path_factory.mktemp("sample")
+    write_sample(sample, views=24, width=320, height=240, supersample=1)
+    photos = {p.name: p.read_bytes() for p in sorted((sample / "images").iterdir())}
     seen: dict = {"puts": 0}
     with httpx.Client(
         base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=60
     ) as http:
-        job = http.post("/v1/jobs", json={"preset": "tiny", "overrides": OVERRIDES}).json()
+        job = http.post("/v1/jobs", json={"preset": "tiny"}).json()
         base = f"/v1/jobs/{job['id']}"
         for name, data in photos.items():
             body = {"name": name, "size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
@@ -107,7 +98,7 @@ def finished(service, sample_photos):
         deadline = time.monotonic() + JOB_TIMEOUT_S
         while (status := http.get(base).json())["state"] not in ("succeeded", "failed"):
             assert time.monotonic() < deadline, f"the job did not finish: {status}"
-            time.sleep(0.5)
+            time.sleep(2)
         seen["job"] = status
         seen["timings"] = http.get(f"{base}/timings").json()
         seen["artifacts"] = {a["key"]: a["size"] for a in http.get(f"{base}/artifacts").json()}
