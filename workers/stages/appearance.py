@@ -82,7 +82,7 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
 
     def report(p: FitProgress) -> None:
         fraction = RASTER_SHARE + (1 - RASTER_SHARE) * p.step / p.steps
-        progress(fraction, f"{model}: step {p.step}/{p.steps}  psnr {p.psnr:.1f} dB")
+        progress(fraction, f"step {p.step}/{p.steps}  psnr {p.psnr:.1f} dB ({model})")
 
     if model == "triplane":
         initial = volume_textures.init_params(
