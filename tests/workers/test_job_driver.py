@@ -3,9 +3,7 @@
 The end-to-end job trains on a small masked sphere (RGBA images and a transforms.json), whose
 field learns quickly enough at `tiny` for held-out PSNR to mean something. Its field stage is
 interrupted once by a TransientError after its first checkpoint: Ray retries the task, and the
-retry resumes from that checkpoint. The job is run once for the session (`sphere_job` in
-tests/conftest.py: `kiln reconstruct`, whose test reads the same job, calls `run_job`); this
-module checks what `run_job` returned and reported, and reruns it on a copy of its store.
+retry resumes from that checkpoint.
 """
 
 import functools
@@ -35,7 +33,6 @@ from pipeline.reference_renderer import render_views
 from pipeline.scene_normalization import SceneTransform
 from pipeline.sdf_training import psnr
 from pipeline.textured_asset import TexturedAsset
-from tests.conftest import copy_job
 from tests.gltf_validator import validate_or_skip
 from workers import stage_manifest
 from workers.directory_store import DirectoryStore
@@ -80,8 +77,6 @@ SETTINGS = [
     "appearance.batch_pixels=1024",
     "appearance.log_every=100",
 ]
-# The same job as `kiln reconstruct` arguments (tests/conftest.py, `sphere_job`).
-CLI_SETTINGS = ["--preset", "tiny", *(arg for setting in SETTINGS for arg in ("--set", setting))]
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -148,17 +143,21 @@ def statuses(result) -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def job(sphere_job, tmp_path_factory):
-    """The session's sphere job (its field interrupted once), in a store of this module's own:
-    the tests below rerun it, corrupt an output and add BOG's stages."""
-    shared = sphere_job.get()
-    store = DirectoryStore(copy_job(shared["out"], tmp_path_factory.mktemp("store")))
+def job(tmp_path_factory):
+    root = tmp_path_factory.mktemp("driver")
+    dataset = write_sphere_dataset(root / "sphere")
+    store = DirectoryStore(root / "store")
+    config = resolve("tiny", assignments=SETTINGS)
+    upload_source(store, JOB, dataset)
+    events = []
+    stages = with_stage("bakedsdf", "field", functools.partial(interrupted_once, root / "marker"))
+    result = run_job(store.url, JOB, config, events.append, stages=stages)
     return {
         "store": store,
-        "config": shared["config"],
-        "dataset": shared["dataset"],
-        "result": shared["result"],
-        "events": shared["events"],
+        "config": config,
+        "dataset": dataset,
+        "result": result,
+        "events": events,
     }
 
 
@@ -167,7 +166,6 @@ def job_file(store, relative) -> Path:
 
 
 def test_job_runs_every_stage(job):
-    assert job["config"] == resolve("tiny", assignments=SETTINGS)
     result = job["result"]
     assert result.status == "succeeded" and result.error is None
     assert statuses(result) == dict.fromkeys(BUILT, "ran")
@@ -449,9 +447,12 @@ def write_photos(folder: Path, count: int) -> Path:
     return folder
 
 
-def test_photos_go_through_ingest_and_colmap(sample_photos, tmp_path):
+def test_photos_go_through_ingest_and_colmap(tmp_path):
+    from pipeline.sample_scene import write_sample
+
+    write_sample(tmp_path / "sample", views=24, width=320, height=240, supersample=1)
     store = DirectoryStore(tmp_path / "store")
-    upload_source(store, "photos", sample_photos / "images")
+    upload_source(store, "photos", tmp_path / "sample" / "images")
     result = run_job(store.url, "photos", resolve("tiny"), stages=METHODS["bakedsdf"][:2])
     assert result.status == "succeeded", result.error
     poses = result.figures["poses"]
