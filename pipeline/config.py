@@ -130,6 +130,13 @@ class FieldConfig(TrainingConfig):
         1024, ge=0, description="random points per step for the eikonal loss"
     )
     interlevel_weight: float = Field(1.0, ge=0)
+    point_weight: float = Field(
+        1.0,
+        ge=0,
+        description="weight of mean |f| at the poses stage's sparse SfM points (0: off); "
+        "what lets an unbounded scene's field find the ground outside its starting ball",
+    )
+    point_samples: int = Field(1024, ge=1, description="SfM points per step for the point loss")
 
     @model_validator(mode="after")
     def _levels_agree(self) -> FieldConfig:

@@ -8,8 +8,8 @@ Adam (optax) with a linear warm-up then log-linear decay from `lr_init` to `lr_f
 global-norm gradient clipping. Deterministic under a seed: every random draw comes from
 `fold_in(key, step)`, so a resumed run draws what the uninterrupted one would have.
 
-The state is {"params", "frozen", "opt_state", "step"}: `frozen` holds parameters the loss reads
-but never trains (BOG's converged proposal levels; empty for the others), carried in the state
+The state is {"params", "frozen", "opt_state", "step"}: `frozen` holds arrays the loss reads but
+never trains (BOG's converged proposal levels; BakedSDF's sparse SfM points), carried in the state
 rather than closed over so that jit sees them as arguments, not as constants to fold, and so
 that they are replicated over devices with the rest. `train_step(state, batch, key)` is a pure
 jitted function of an explicit batch, so data parallelism (data_parallel.py) shards the batch

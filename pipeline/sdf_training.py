@@ -1,7 +1,12 @@
 """Training BakedSDF's field: its losses and its `FieldModel` for the shared loop.
 
 Loss (methods.md): photometric L2 + `eikonal_weight` * E[(|grad f| - 1)^2] (on the final ray
-samples and on random points of contracted space) + `interlevel_weight` * the proposal loss.
+samples and on random points of contracted space) + `interlevel_weight` * the proposal loss;
+where the poses stage found sparse SfM points, also `point_weight` * E|f(c(p))| over a random
+`point_samples` of them, for the field and each proposal level (Geo-NeuS's sparse-point SDF
+loss; not in BakedSDF). It is what lets an unbounded scene's field find surfaces outside its
+starting ball: there f starts at ~0.5 contracted units, where density and its gradient are
+~exp(-f / beta), and the photometric loss alone paints the ground on the far dome instead.
 The optimiser, the jitted step, the loop with checkpoints and resume, data parallelism and
 chunked image rendering are the shared ones of `field_training.py`; this module keeps the
 BakedSDF-shaped entry points (`train_sdf_field`, `make_train_step(specs, ...)`, ...) over them.
@@ -14,11 +19,13 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from pipeline import field_training, stepfun
 from pipeline.cameras import Camera
 from pipeline.checkpoints import CheckpointSink
 from pipeline.config import FieldConfig
+from pipeline.contraction import contract
 from pipeline.field_training import (
     TrainProgress,
     TrainResult,
@@ -28,7 +35,13 @@ from pipeline.field_training import (
     psnr,
 )
 from pipeline.ray_batches import PixelSet, RayBatch
-from pipeline.sdf_field import SdfFieldSpec, annealed_beta, init_sdf_field, sdf_with_gradient
+from pipeline.sdf_field import (
+    SdfFieldSpec,
+    annealed_beta,
+    init_sdf_field,
+    sdf_and_features,
+    sdf_with_gradient,
+)
 from pipeline.sdf_rendering import FieldSpecs, RenderSpec, proposal_anneal, render_rays
 
 __all__ = [
@@ -44,6 +57,7 @@ __all__ = [
     "loss_fn",
     "make_optimizer",
     "make_train_step",
+    "point_loss",
     "psnr",
     "render_image",
     "train_sdf_field",
@@ -88,8 +102,10 @@ def betas_at(config: FieldConfig, progress) -> tuple:
     return tuple(annealed_beta(progress, config.beta_0, b1) for b1 in config.beta_1)
 
 
-def loss_fn(params, specs: FieldSpecs, config: FieldConfig, batch: RayBatch, key, progress):
-    """Scalar loss and a dict of its parts."""
+def loss_fn(
+    params, specs: FieldSpecs, config: FieldConfig, batch: RayBatch, key, progress, points=None
+):
+    """Scalar loss and a dict of its parts; `points` [P, 3] normalised SfM points or None."""
     k_render, k_points = jax.random.split(key)
     out = render_rays(
         params,
@@ -103,14 +119,29 @@ def loss_fn(params, specs: FieldSpecs, config: FieldConfig, batch: RayBatch, key
     mse = jnp.mean((out["rgb"] - batch.rgb) ** 2)
     grads = out["sdf_grad"].reshape(-1, 3)
     if config.eikonal_points:
-        points = jax.random.uniform(k_points, (config.eikonal_points, 3), minval=-2.0, maxval=2.0)
-        grads = jnp.concatenate([grads, sdf_with_gradient(params["field"], specs.field, points)[2]])
+        z = jax.random.uniform(k_points, (config.eikonal_points, 3), minval=-2.0, maxval=2.0)
+        grads = jnp.concatenate([grads, sdf_with_gradient(params["field"], specs.field, z)[2]])
     eikonal = jnp.mean((jnp.linalg.norm(grads, axis=-1) - 1.0) ** 2)
     interlevel = stepfun.interlevel_loss(
         out["s_final"], out["w_final"], out["s_props"], out["w_props"]
     )
     loss = mse + config.eikonal_weight * eikonal + config.interlevel_weight * interlevel
-    return loss, {"mse": mse, "eikonal": eikonal, "interlevel": interlevel}
+    parts = {"mse": mse, "eikonal": eikonal, "interlevel": interlevel}
+    if points is not None and config.point_weight > 0:
+        k_sparse = jax.random.fold_in(key, 2)  # not a third split: keeps runs without points
+        picked = points[jax.random.randint(k_sparse, (config.point_samples,), 0, len(points))]
+        parts["points"] = point_loss(params, specs, picked)
+        loss = loss + config.point_weight * parts["points"]
+    return loss, parts
+
+
+def point_loss(params, specs: FieldSpecs, points) -> jax.Array:
+    """Mean |f| at normalised surface points [P, 3], over the field and its proposal levels
+    (each level is an SDF whose zero set should pass through them)."""
+    z = contract(points, jnp)
+    levels = [(params["field"], specs.field)]
+    levels += list(zip(params["proposals"], specs.proposals, strict=True))
+    return sum(jnp.mean(jnp.abs(sdf_and_features(p, s, z)[0])) for p, s in levels) / len(levels)
 
 
 @dataclass(frozen=True)
@@ -125,8 +156,9 @@ class SdfModel:
         return init_params(key, self.specs)
 
     def loss(self, params, frozen, batch: RayBatch, key, progress):
-        del frozen  # BakedSDF trains its proposal levels jointly: nothing is frozen
-        return loss_fn(params, self.specs, self.config, batch, key, progress)
+        # BakedSDF trains its proposal levels jointly; `frozen` holds only the SfM points.
+        points = frozen.get("points")
+        return loss_fn(params, self.specs, self.config, batch, key, progress, points)
 
     def render(self, params, frozen, origins, dirs) -> dict:
         del frozen
@@ -157,19 +189,30 @@ def train_sdf_field(
     checkpoints: CheckpointSink | None = None,
     stop_after: int | None = None,
     mesh=None,
+    points: np.ndarray | None = None,
 ) -> TrainResult:
     """Train on `pixels` for `config.steps` steps (field_training.train_field), resuming from
-    `checkpoints` if it has one; `stop_after` and `mesh` as there."""
+    `checkpoints` if it has one; `stop_after` and `mesh` as there. `points` [P, 3]: sparse
+    surface points in normalised coordinates (the poses stage's), for the point loss."""
+    frozen = sparse_points(points, config)
     return field_training.train_field(
         SdfModel(build_specs(config, background), config),
         pixels,
         config,
+        frozen=frozen,
         seed=seed,
         progress=progress,
         checkpoints=checkpoints,
         stop_after=stop_after,
         mesh=mesh,
     )
+
+
+def sparse_points(points: np.ndarray | None, config: FieldConfig) -> dict:
+    """The `frozen` entry the loss reads its SfM points from: {} without points or weight."""
+    if points is None or len(points) == 0 or config.point_weight <= 0:
+        return {}
+    return {"points": jnp.asarray(points, jnp.float32)}
 
 
 def render_image(params, specs: FieldSpecs, config: FieldConfig, camera: Camera) -> dict:

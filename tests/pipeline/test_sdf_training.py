@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from pipeline.cameras import Camera, look_at
@@ -12,7 +13,15 @@ from pipeline.contraction import contract
 from pipeline.ray_batches import pixel_set, sample_batch
 from pipeline.rays import camera_rays
 from pipeline.sdf_field import sdf_and_features
-from pipeline.sdf_training import build_specs, init_params, psnr, render_image, train_sdf_field
+from pipeline.sdf_training import (
+    build_specs,
+    init_params,
+    loss_fn,
+    point_loss,
+    psnr,
+    render_image,
+    train_sdf_field,
+)
 
 
 def sphere_scene(count=6, size=24, radius=0.5, centre=(0.0, 0.0, 0.0)):
@@ -98,3 +107,48 @@ def test_the_surface_moves_to_where_the_photos_put_it():
     f, _ = sdf_and_features(result.params["field"], result.specs.field, z)
     crossing = r[np.argmax(np.asarray(f) > 0, axis=1)]
     np.testing.assert_allclose(crossing, radius, atol=0.08)
+
+
+def test_sfm_points_pull_every_levels_zero_set_through_them(tiny_config):
+    """The point loss alone, minimised, puts f = 0 at the points for the field and each proposal
+    level, also where the points lie beyond the unit ball (contracted) and far outside the
+    starting ball; the training loss carries it as one more weighted part."""
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-2.0, 2.0, (256, 2))  # a ground plane out to twice the unit ball
+    points = jnp.asarray(np.concatenate([xy, np.full((256, 1), -0.4)], axis=1), jnp.float32)
+    specs = build_specs(tiny_config, None)  # unbounded: ball and far dome
+    params = init_params(jax.random.PRNGKey(0), specs)
+    z = contract(points, xp=jnp)
+    levels = [("field", lambda p: (p["field"], specs.field))] + [
+        (f"proposal {k}", lambda p, k=k: (p["proposals"][k], specs.proposals[k]))
+        for k in range(len(specs.proposals))
+    ]
+
+    def mean_abs_f(p):
+        return {
+            name: float(jnp.mean(jnp.abs(sdf_and_features(*get(p), z)[0]))) for name, get in levels
+        }
+
+    assert min(mean_abs_f(params).values()) > 0.2
+    optimizer = optax.adam(1e-2)
+    state = optimizer.init(params)
+
+    @jax.jit
+    def step(params, state):
+        grads = jax.grad(point_loss)(params, specs, points)
+        updates, state = optimizer.update(grads, state)
+        return optax.apply_updates(params, updates), state
+
+    for _ in range(150):
+        params, state = step(params, state)
+    assert max(mean_abs_f(params).values()) < 0.03, mean_abs_f(params)
+
+    images, cameras = sphere_scene()
+    batch = sample_batch(jax.random.PRNGKey(1), pixel_set(images, cameras), 64)
+    key = jax.random.PRNGKey(2)
+    with_points, parts = loss_fn(params, specs, tiny_config, batch, key, 0.5, points)
+    without, parts_without = loss_fn(params, specs, tiny_config, batch, key, 0.5, None)
+    assert "points" in parts and "points" not in parts_without
+    np.testing.assert_allclose(
+        with_points - without, tiny_config.point_weight * parts["points"], rtol=1e-4, atol=1e-7
+    )

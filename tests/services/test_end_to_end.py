@@ -25,6 +25,9 @@ from tests.services.test_api import keys
 from workers.stage_timings import format_bytes, format_seconds
 
 JOB_TIMEOUT_S = 600
+# `tiny` made lighter still: this module checks the protocol, the checksums, the metrics and
+# the dashboard, not the scene's quality (tests/workers/test_job_driver.py does).
+LIGHT = ["field.steps=100", "mesh.resolution=97", "appearance.steps=100"]
 DROPPED, REPEATED = ("view_000.jpg", 1), ("view_001.jpg", 0)  # (photo, chunk index)
 
 
@@ -67,7 +70,7 @@ def finished(service, tmp_path_factory):
     with httpx.Client(
         base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=60
     ) as http:
-        job = http.post("/v1/jobs", json={"preset": "tiny"}).json()
+        job = http.post("/v1/jobs", json={"preset": "tiny", "overrides": LIGHT}).json()
         base = f"/v1/jobs/{job['id']}"
         for name, data in photos.items():
             body = {"name": name, "size": len(data), "sha256": hashlib.sha256(data).hexdigest()}

@@ -7,9 +7,11 @@ a re-run after a lost worker resumes from the last one). Writes:
   field/field.json     what is needed to rebuild the field's specs: background, the scene
                        transform, the train and held-out image names
   field/heldout/*.png  renders of the held-out views
-Figures: steps, resumed_from, train_psnr (dB, last reporting window's batch), heldout_psnr (dB,
-mean over the held-out views; null without a held-out split), per-view PSNR, rays_per_s, and
-the training curve (`curve`: step, loss and batch PSNR in dB at each report of this run).
+Figures: steps, resumed_from, sfm_points (the poses stage's sparse points, which the point
+loss pins the surface to; 0 for a NeRF dataset's given cameras), train_psnr (dB, last reporting
+window's batch), heldout_psnr (dB, mean over the held-out views; null without a held-out split),
+per-view PSNR, rays_per_s, and the training curve (`curve`: step, loss and batch PSNR in dB at
+each report of this run).
 
 Masked or unbounded: a dataset whose images have an alpha channel (NeRF-synthetic) is a masked
 object on `data.background`; anything else (photos) is an unbounded scene with no background
@@ -76,6 +78,7 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
         seed=config.seed,
         progress=lambda report: progress(TRAIN_SHARE * report.step / report.steps, say(report)),
         checkpoints=StoreCheckpoints(store, job_key(job_id, f"{FOLDER}/{SCRATCH}")),
+        points=dataset.points,
     )
     store.put_bytes(
         job_key(job_id, f"{FOLDER}/params.npz"), to_bytes(result.params, config.field.steps)
@@ -87,6 +90,7 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
         "steps": config.field.steps,
         "resumed_from": result.resumed_from,
         "train_views": len(dataset.train),
+        "sfm_points": 0 if dataset.points is None else len(dataset.points),
         "heldout_views": len(dataset.test),
         "train_psnr": history[-1].psnr if history else None,
         "heldout_psnr": float(np.mean(list(heldout.values()))) if heldout else None,
