@@ -1,7 +1,6 @@
 """`kiln reconstruct` on a real local Ray: a small NeRF dataset (transforms.json) at `tiny`.
 
-The dataset is the job driver test's; its settings are lighter still, since this module checks
-the command (its summary, its tables, its errors), not the scene's quality.
+The dataset and settings are the job driver test's, so the field's compilation is shared.
 """
 
 import contextlib
@@ -18,8 +17,7 @@ from services.cli.main import main
 from services.cli.reconstruct import default_job_id
 from tests.workers.test_job_driver import SETTINGS, start_local_ray, write_sphere_dataset
 
-LIGHT = [*SETTINGS, "field.steps=50", "mesh.resolution=65", "appearance.steps=50"]
-FAST = ["--preset", "tiny", *(arg for setting in LIGHT for arg in ("--set", setting))]
+FAST = ["--preset", "tiny", *(arg for setting in SETTINGS for arg in ("--set", setting))]
 
 
 @pytest.fixture(scope="module", autouse=True)
