@@ -27,8 +27,11 @@ SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 demo: $(STAMP)
 	$(BIN)/kiln demo
 
+# Two test processes or more (pytest-xdist), each module whole in one of them (its module-scoped
+# fixtures, such as a whole job or a local Ray, are made once): much of the suite is single-
+# threaded (XLA compiles, Python, waiting on subprocesses), so two cores run it ~1.5x faster.
 test: $(STAMP) $(GLTF_VALIDATOR_STAMP) chromium
-	$(BIN)/python -m pytest --durations=25
+	$(BIN)/python -m pytest -n auto --maxprocesses=4 --dist loadfile --durations=25
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -49,6 +49,12 @@ class PosesConfig(StrictModel):
         0.5, gt=0.0, le=1.0, description="fewer registered photos than this is an error"
     )
     num_threads: int = Field(-1, ge=-1, description="-1: all the CPUs the stage is given")
+    points_for_given_cameras: bool = Field(
+        True,
+        description="photos of an unbounded scene that come with their cameras (a NeRF "
+        "dataset without alpha): run SfM anyway for its sparse points, aligned to the given "
+        "cameras, for the field's point loss",
+    )
 
 
 class DataConfig(StrictModel):

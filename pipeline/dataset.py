@@ -58,6 +58,16 @@ def holdout_split(count: int, every: int) -> tuple[np.ndarray, np.ndarray]:
     return indices[~test], indices[test]
 
 
+def images_have_alpha(paths) -> bool:
+    """Whether any of the image files has an alpha channel or a transparent colour: a masked
+    object (NeRF-synthetic) rather than an unbounded scene."""
+    for path in paths:
+        with Image.open(path) as image:
+            if image.mode in ("RGBA", "LA", "PA") or "transparency" in image.info:
+                return True
+    return False
+
+
 def load_image(path: Path, background: float, downscale: float = 1.0) -> np.ndarray:
     """[H, W, 3] float32 in [0, 1]; RGBA composited on a grey level `background`."""
     try:
@@ -85,17 +95,30 @@ def load_colmap(model_dir: Path, image_dir: Path, config: DataConfig = DataConfi
     return _assemble(model.names, paths, model.cameras, transform, config, points)
 
 
-def load_transforms(path: Path, config: DataConfig = DataConfig()) -> Dataset:
-    """A dataset from a NeRF `transforms.json` (RGBA composited on `config.background`)."""
+def load_transforms(
+    path: Path, config: DataConfig = DataConfig(), points: np.ndarray | None = None
+) -> Dataset:
+    """A dataset from a NeRF `transforms.json` (RGBA composited on `config.background`).
+
+    `points` [P, 3]: sparse surface points in the transforms' frame (SfM's, found for these
+    cameras by the poses stage), which shape the normalisation as a COLMAP model's do."""
     frames = read_transforms(path)
     cameras = [frame.camera for frame in frames]
     paths = [frame.image_path for frame in frames]
     names = [str(p.relative_to(Path(path).parent.resolve())) for p in paths]
-    return _assemble(names, paths, cameras, normalize_scene(cameras), config, None)
+    if points is not None and not len(points):
+        points = None
+    transform = normalize_scene(cameras, points)
+    normalized = None if points is None else transform.to_normalized(points)
+    return _assemble(names, paths, cameras, transform, config, normalized)
 
 
-def load_dataset(path: Path, config: DataConfig = DataConfig()) -> Dataset:
+def load_dataset(
+    path: Path, config: DataConfig = DataConfig(), points: np.ndarray | None = None
+) -> Dataset:
     """Find and load a dataset: a transforms.json, a COLMAP model folder, or a poses output.
+
+    `points` go with a transforms.json (`load_transforms`); a COLMAP model has its own.
 
     Looks for, in order: `path` itself as a `transforms*.json`; `path/transforms.json` (or
     `transforms_train.json`); `path/sparse` (or `sparse/0`) with `path/images`; `path` as a
@@ -103,10 +126,10 @@ def load_dataset(path: Path, config: DataConfig = DataConfig()) -> Dataset:
     """
     path = Path(path)
     if path.is_file() and path.suffix == ".json":
-        return load_transforms(path, config)
+        return load_transforms(path, config, points)
     for name in ("transforms.json", "transforms_train.json"):
         if (path / name).exists():
-            return load_transforms(path / name, config)
+            return load_transforms(path / name, config, points)
     for model_dir in (path / "sparse", path / "sparse" / "0"):
         if is_model_dir(model_dir) and (path / "images").is_dir():
             return load_colmap(model_dir, path / "images", config)

@@ -2,6 +2,8 @@
 
 SIFT extraction, matching (exhaustive for small sets, sequential beyond), incremental mapping with
 the largest model kept, undistortion to PINHOLE, and the scene normalisation of the result.
+For photos that come with their cameras (a NeRF dataset), `points_for_given_cameras` runs the
+same SfM only for its sparse points, carried into the given cameras' frame.
 Output layout under `out_dir`:
   sparse/      the undistorted PINHOLE model (COLMAP binary), in COLMAP's own frame
   images/      the undistorted photos that model refers to
@@ -21,18 +23,24 @@ from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
 from PIL import Image
 
+from pipeline.cameras import Camera
 from pipeline.colmap_model import read_model
 from pipeline.config import PosesConfig
 from pipeline.errors import InputError
 from pipeline.ingest import list_photos
+from pipeline.pose_alignment import umeyama
 from pipeline.scene_normalization import SceneTransform, normalize_scene
 
 # progress(fraction in [0, 1], message)
 ProgressFn = Callable[[float, str], None]
 
 MIN_REGISTERED = 3
+# Given cameras and SfM's disagree beyond this (rms centre residual after the similarity, as a
+# share of the given centres' rms spread): the points are not trusted.
+MAX_ALIGNMENT_RESIDUAL = 0.02
 
 
 @dataclass(frozen=True)
@@ -114,20 +122,112 @@ def estimate_poses(
     return result
 
 
-def _extract(pycolmap, database: Path, image_dir: Path, config: PosesConfig, threads: int) -> None:
+@dataclass(frozen=True)
+class GivenCameraPoints:
+    """Sparse SfM points in the frame of cameras that came with the photos."""
+
+    points: np.ndarray  # [P, 3] in the given cameras' frame; [0, 3] when there are none
+    registered: int  # photos SfM registered (and aligned on)
+    residual: float  # rms centre residual after alignment, share of the cameras' spread
+    note: str  # what was done, or why there are no points
+    seconds: dict[str, float]
+
+
+def points_for_given_cameras(
+    image_dir: Path,
+    cameras: dict[str, Camera],
+    work_dir: Path,
+    config: PosesConfig,
+    *,
+    seed: int = 0,
+    num_threads: int | None = None,
+    progress: ProgressFn | None = None,
+) -> GivenCameraPoints:
+    """SfM's sparse points for photos whose cameras are given ({name relative to `image_dir`:
+    camera}): extraction, matching and incremental mapping as in `estimate_poses`, then the
+    similarity that best maps the model's camera centres onto the given ones (Umeyama) carries
+    its points over; its own poses are dropped. No points, with a note saying why, where fewer
+    than 3 photos register or the centres disagree by more than MAX_ALIGNMENT_RESIDUAL."""
+    import pycolmap
+
+    names = sorted(cameras)
+    work_dir = Path(work_dir)
+    shutil.rmtree(work_dir, ignore_errors=True)
+    work_dir.mkdir(parents=True)
+    threads = num_threads if num_threads is not None else config.num_threads
+    report = progress or (lambda fraction, message: None)
+    seconds: dict[str, float] = {}
+    database, log = work_dir / "database.db", work_dir / "colmap.log"
+    report(0.0, f"extracting SIFT features from {len(names)} photos for sparse points")
+    with _colmap_step(log, seconds, "extract"):
+        _extract(pycolmap, database, image_dir, config, threads, names)
+    matcher = _choose_matcher(config, len(names))
+    report(0.3, f"matching features ({matcher})")
+    with _colmap_step(log, seconds, "match"):
+        _match(pycolmap, database, config, matcher, threads)
+    report(0.6, "incremental mapping")
+    with _colmap_step(log, seconds, "map"):
+        model = _map(pycolmap, database, image_dir, work_dir / "sparse", threads, seed)
+    images = [model.images[i] for i in model.reg_image_ids()]
+    shared = [image for image in images if image.name in cameras]
+    none = np.zeros((0, 3))
+    if len(shared) < MIN_REGISTERED:
+        note = f"no sparse points: SfM registered {len(shared)} of {len(names)} photos"
+        return GivenCameraPoints(none, len(shared), float("nan"), note, seconds)
+    sfm_centres = np.array([_centre(image) for image in shared])
+    given = np.array([cameras[image.name].centre for image in shared])
+    alignment = umeyama(sfm_centres, given)
+    spread = np.sqrt(np.mean(np.sum((given - given.mean(axis=0)) ** 2, axis=1)))
+    misfit = alignment.apply(sfm_centres) - given
+    residual = float(np.sqrt(np.mean(np.sum(misfit**2, axis=1))) / max(spread, 1e-12))
+    if residual > MAX_ALIGNMENT_RESIDUAL:
+        note = (
+            f"no sparse points: SfM's cameras and the given ones disagree (rms centre residual "
+            f"{100 * residual:.1f} % of their spread after a similarity alignment)"
+        )
+        return GivenCameraPoints(none, len(shared), residual, note, seconds)
+    xyz = np.array([point.xyz for point in model.points3D.values()], np.float64).reshape(-1, 3)
+    points = alignment.apply(xyz)
+    note = (
+        f"{len(points)} sparse points from {len(shared)} of {len(names)} photos, aligned to "
+        f"the given cameras (rms centre residual {100 * residual:.2f} % of their spread)"
+    )
+    shutil.rmtree(work_dir / "sparse", ignore_errors=True)
+    database.unlink(missing_ok=True)
+    report(1.0, note)
+    return GivenCameraPoints(points, len(shared), residual, note, seconds)
+
+
+def _centre(image) -> np.ndarray:
+    """A registered pycolmap image's camera centre, world frame."""
+    w2c = image.cam_from_world().matrix()
+    return -w2c[:, :3].T @ w2c[:, 3]
+
+
+def _extract(
+    pycolmap,
+    database: Path,
+    image_dir: Path,
+    config: PosesConfig,
+    threads: int,
+    names: list[str] | None = None,
+) -> None:
+    """SIFT features of `names` (paths relative to `image_dir`; default: its photos)."""
     options = pycolmap.FeatureExtractionOptions()
     options.num_threads = threads
     options.sift.max_num_features = config.max_num_features
+    paths = [Path(image_dir) / name for name in names] if names else list_photos(image_dir)
     pycolmap.extract_features(
         database,
         image_dir,
-        camera_mode=_camera_mode(pycolmap, image_dir, config),
+        image_names=list(names or []),
+        camera_mode=_camera_mode(pycolmap, paths, config),
         extraction_options=options,
         device=pycolmap.Device.cpu,
     )
 
 
-def _camera_mode(pycolmap, image_dir: Path, config: PosesConfig):
+def _camera_mode(pycolmap, paths: list[Path], config: PosesConfig):
     """COLMAP's camera grouping: 'auto' shares one camera when every photo has the same size
     and the same EXIF make, model and focal length (one camera took them all), else one camera
     per photo. Shared intrinsics are much better constrained."""
@@ -135,7 +235,7 @@ def _camera_mode(pycolmap, image_dir: Path, config: PosesConfig):
         return pycolmap.CameraMode.SINGLE
     if config.camera_mode == "per_image":
         return pycolmap.CameraMode.PER_IMAGE
-    signatures = {_camera_signature(path) for path in list_photos(image_dir)}
+    signatures = {_camera_signature(path) for path in paths}
     return pycolmap.CameraMode.SINGLE if len(signatures) == 1 else pycolmap.CameraMode.PER_IMAGE
 
 

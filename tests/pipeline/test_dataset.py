@@ -69,6 +69,24 @@ def test_downscale_scales_images_and_intrinsics(tmp_path):
     assert (data.cameras[0].width, data.cameras[0].fx) == (32, 30.0)
 
 
+def test_points_given_with_transforms_shape_the_normalisation_as_a_models_do(tmp_path):
+    """Sparse points handed in with a transforms.json are normalised with the cameras, and
+    scale the scene as the same points in a COLMAP model would."""
+    cams = orbit_cameras()
+    names = [f"v{k:02d}.jpg" for k in range(len(cams))]
+    write_images(tmp_path / "images", names)
+    write_transforms(tmp_path / "images" / "transforms.json", cams, names)
+    points = np.random.default_rng(2).normal(scale=2.0, size=(200, 3)) + [1.0, 0.0, 0.0]
+    write_text_model(tmp_path / "sparse", cams, names, points)
+    given = load_transforms(tmp_path / "images" / "transforms.json", points=points)
+    model = load_colmap(tmp_path / "sparse", tmp_path / "images")
+    plain = load_transforms(tmp_path / "images" / "transforms.json")
+    assert plain.points is None and given.transform.scale != plain.transform.scale
+    np.testing.assert_allclose(given.transform.scale, model.transform.scale, rtol=1e-6)
+    np.testing.assert_allclose(given.points, model.points, atol=1e-6)
+    np.testing.assert_allclose(given.transform.to_world(given.points), points, atol=1e-9)
+
+
 def test_colmap_text_model_roundtrip(tmp_path):
     cams = orbit_cameras()
     names = [f"v{k:02d}.jpg" for k in range(len(cams))]

@@ -300,7 +300,7 @@ def test_time_table(job):
     assert rows["mesh"]["reference_hours"] == 20.7
     assert rows["simplify"]["reference_hours"] == 3.7
     assert rows["appearance"]["reference_hours"] == 26.2
-    assert rows["poses"]["note"] == "cameras from transforms.json"
+    assert rows["poses"]["note"].startswith("cameras from transforms.json; masked (alpha)")
     assert result.timings["total"]["reference_hours"] == 60.1
 
 

@@ -1,6 +1,7 @@
 """The field stage (BakedSDF) as a job stage: posed images -> `field/`.
 
-Reads the dataset from `poses/` (COLMAP) or, for a NeRF dataset, from `input/`; trains on the
+Reads the dataset from `poses/` (COLMAP) or, for a NeRF dataset, from `input/` (with the sparse
+points the poses stage may have found for its cameras, `poses/points.npy`); trains on the
 train split with `pipeline.sdf_training`; checkpoints go to `field/checkpoints/` (scratch state:
 a re-run after a lost worker resumes from the last one). Writes:
   field/params.npz     the trained parameters (`pipeline.checkpoints.to_bytes`, with the step)
@@ -29,13 +30,13 @@ from PIL import Image
 
 from pipeline.checkpoints import to_bytes
 from pipeline.config import ReconstructionConfig
-from pipeline.dataset import Dataset, load_dataset
+from pipeline.dataset import Dataset, images_have_alpha, load_dataset
 from pipeline.ray_batches import pixel_set
 from pipeline.sdf_training import TrainProgress, psnr, render_image, train_sdf_field
 from workers.artifact_store import ArtifactStore
 from workers.stage_manifest import SCRATCH, job_key
 from workers.stages.ingest import INPUT, TRANSFORMS
-from workers.stages.poses import cameras_from_transforms
+from workers.stages.poses import cameras_from_transforms, given_camera_points
 from workers.stages.transfer import download
 
 FOLDER = "field"
@@ -112,8 +113,9 @@ def load_job_dataset(
     unbounded)."""
     if cameras_from_transforms(store, job_id):
         folder = download(store, job_id, INPUT, tmp / INPUT)
-        dataset = load_dataset(folder / TRANSFORMS, config.data)
-        masked = _has_alpha(Path(folder) / name for name in dataset.names)
+        points = given_camera_points(store, job_id)
+        dataset = load_dataset(folder / TRANSFORMS, config.data, points)
+        masked = images_have_alpha(Path(folder) / name for name in dataset.names)
     else:
         folder = tmp / "poses"
         for part in ("sparse/", "images/"):
@@ -121,14 +123,6 @@ def load_job_dataset(
         dataset = load_dataset(folder, config.data)
         masked = False
     return dataset, (_BACKGROUNDS[config.data.background] if masked else None)
-
-
-def _has_alpha(paths) -> bool:
-    for path in paths:
-        with Image.open(path) as image:
-            if image.mode in ("RGBA", "LA", "PA") or "transparency" in image.info:
-                return True
-    return False
 
 
 def say(report: TrainProgress) -> str:
