@@ -38,9 +38,7 @@ def test_lego_registers_and_matches_ground_truth(lego_dir, tmp_path):
 def small_sample(tmp_path_factory):
     from pipeline.sample_scene import write_sample
 
-    return write_sample(
-        tmp_path_factory.mktemp("sample"), views=24, width=320, height=240
-    )
+    return write_sample(tmp_path_factory.mktemp("sample"), views=24, width=320, height=240)
 
 
 def given_cameras(transforms_path):
