@@ -5,8 +5,11 @@ never loads JAX or runs a stage), whose JSON lines update the job's stage, perce
 heartbeat in the database. Claiming is an atomic state change in the database
 (`JobRepository.claim_next`), so two API replicas never start one job. A job whose driver
 stops heartbeating for `heartbeat_timeout_s` (its host died) is requeued and resumes: the
-driver skips the stages that completed. Cancelling ends the child with SIGTERM (its Ray tasks
-are cancelled with it) and, after 5 s, SIGKILL.
+driver skips the stages that completed. A driver killed by a signal before it reported a
+result (out of memory, a killed process) is requeued the same way, until the job has had
+`driver_runs` drivers; what it left in its process group (its local Ray) is ended first. A
+driver that exits with a status of its own is a bug, reported as the job's failure. Cancelling
+ends the child with SIGTERM (its Ray tasks are cancelled with it) and, after 5 s, SIGKILL.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -169,15 +173,19 @@ class Dispatcher:
             self.running.pop(run.job_id, None)
         run.config_path.unlink(missing_ok=True)
         result = run.result
+        code = run.process.returncode
+        if result is None and not run.cancelled:
+            _end_group(run.process.pid)  # its local Ray, if it left one
         if run.cancelled:
             self.repository.finish(run.job_id, "cancelled", error="cancelled on request")
+        elif result is None and code < 0 and self._rerun_killed(run.job_id, -code):
+            return
         elif result is None:
-            code = run.process.returncode
             why = _last_line(run.stderr_path)
             self.repository.finish(
                 run.job_id,
                 "failed",
-                error=f"the job's driver exited with status {code}"
+                error=_exit_description(code)
                 + (f": {why}" if why else "")
                 + f" (its stderr: {run.stderr_path})",
             )
@@ -198,6 +206,20 @@ class Dispatcher:
         log.info("job %s: driver ended", run.job_id)
         if self.on_finished:
             self.on_finished(run.job_id)
+
+    def _rerun_killed(self, job_id: str, signum: int) -> bool:
+        """Requeue a job whose driver a signal killed, if it has runs left; whether it did."""
+        job = self.repository.job(job_id)
+        if job is None or job.attempts >= self.settings.driver_runs:
+            return False
+        if not self.repository.requeue(job_id):
+            return False
+        log.warning(
+            "job %s: its driver was killed (%s); requeued for run %d of %d, which resumes "
+            "from the last complete stage",
+            job_id, _signal_name(signum), job.attempts + 1, self.settings.driver_runs,
+        )  # fmt: skip
+        return True
 
     def wait_idle(self, timeout_s: float) -> bool:
         """Whether every running job ended within `timeout_s` (tests, shutdown)."""
@@ -220,6 +242,27 @@ def _terminate(process: subprocess.Popen) -> None:
         os.killpg(process.pid, 9)
     except ProcessLookupError:
         pass
+
+
+def _end_group(pgid: int) -> None:
+    """SIGKILL whatever is left in a dead driver's process group (it led one)."""
+    try:
+        os.killpg(pgid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def _signal_name(signum: int) -> str:
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"
+
+
+def _exit_description(code: int) -> str:
+    if code < 0:
+        return f"the job's driver was killed by {_signal_name(-code)} (every run allowed)"
+    return f"the job's driver exited with status {code}"
 
 
 def _last_line(path: Path, limit: int = 300) -> str:

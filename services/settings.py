@@ -33,6 +33,12 @@ class Settings(BaseSettings):
     max_images: int = Field(2000, ge=3)
     max_zip_ratio: float = Field(200.0, gt=1, description="uncompressed / compressed, per entry")
     heartbeat_timeout_s: float = Field(120.0, gt=0, description="a silent driver is requeued")
+    driver_runs: int = Field(
+        3,
+        ge=1,
+        description="a driver killed by a signal (out of memory, a killed process) is "
+        "restarted, resuming from its last complete stage, until the job has had this many",
+    )
     viewer_secret: str | None = Field(None, description="signs viewer links (viewer_links.py)")
     viewer_link_ttl_s: float = Field(7 * 24 * 3600.0, gt=0, description="a viewer link's life")
 

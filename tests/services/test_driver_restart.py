@@ -1,0 +1,75 @@
+"""A job's driver killed mid-job, through the real API, dispatcher and driver process: the
+dispatcher notices, ends what the dead driver left (its local Ray), requeues the job, and a new
+driver resumes from the last complete stage (the field from its last checkpoint) to success."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+
+from fastapi.testclient import TestClient
+
+from services.api.app import create_app
+from services.job_database import JobRepository, make_engine
+from tests.services.test_api import auth, keys, make_settings, new_job, put_files
+from tests.services.test_cancel import kiln_processes
+from tests.workers.test_job_driver import SETTINGS, write_sphere_dataset
+
+FIELD_STEPS = 300
+
+
+def wait_for(client, token, job_id, done, timeout_s: float) -> dict:
+    deadline = time.monotonic() + timeout_s
+    status: dict = {}
+    while time.monotonic() < deadline:
+        status = client.get(f"/v1/jobs/{job_id}", headers=auth(token)).json()
+        if done(status):
+            return status
+        time.sleep(0.2)
+    raise AssertionError(f"timed out; last status {status}")
+
+
+def test_a_killed_driver_is_restarted_and_resumes_from_the_last_complete_stage(tmp_path):
+    folder = write_sphere_dataset(tmp_path / "sphere")
+    transforms = json.loads((folder / "transforms.json").read_text())
+    for frame in transforms["frames"]:  # uploads keep file names only
+        frame["file_path"] = frame["file_path"].rsplit("/", 1)[-1]
+    files = {"transforms.json": json.dumps(transforms).encode()}
+    files |= {p.name: p.read_bytes() for p in sorted((folder / "images").iterdir())}
+    settings = make_settings(tmp_path)
+    token, _, _ = keys(settings)
+    before = set(kiln_processes())
+    with TestClient(create_app(settings)) as client:
+        overrides = [*SETTINGS, f"field.steps={FIELD_STEPS}"]
+        job_id = new_job(client, token, overrides=overrides)["id"]
+        assert put_files(client, token, job_id, files).status_code == 200
+        assert client.post(f"/v1/jobs/{job_id}/commit", headers=auth(token)).status_code == 200
+        # Past the field's step-100 report (its step-50 checkpoint is written by then).
+        training = wait_for(
+            client, token, job_id, lambda s: s["stage"] == "field" and s["percent"] >= 30, 240
+        )
+        assert training["state"] == "running", training
+        first = set(kiln_processes()) - before
+        (driver,) = [p for p in first if "workers.job_process" in kiln_processes().get(p, "")]
+        os.kill(driver, signal.SIGKILL)
+        final = wait_for(
+            client, token, job_id, lambda s: s["state"] not in ("queued", "running"), 400
+        )
+        assert final["state"] == "succeeded", final
+        timings = client.get(f"/v1/jobs/{job_id}/timings", headers=auth(token)).json()
+        manifest = client.get(
+            f"/v1/jobs/{job_id}/artifacts/field/done.json", headers=auth(token)
+        ).json()
+    statuses = {row["stage"]: row["status"] for row in timings["stages"]}
+    assert statuses["ingest"] == statuses["poses"] == "cached"
+    assert {statuses[s] for s in ("field", "grid", "mesh", "export", "evaluate")} == {"ran"}
+    assert manifest["figures"]["resumed_from"] in (50, 100)
+    # Nothing the first driver started outlived it (its raylet, GCS and workers).
+    assert not first & set(kiln_processes()), {p: kiln_processes().get(p) for p in first}
+    engine = make_engine(settings.database)
+    try:
+        assert JobRepository(engine).job(job_id).attempts == 2
+    finally:
+        engine.dispose()
