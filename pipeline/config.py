@@ -143,6 +143,12 @@ class FieldConfig(TrainingConfig):
         "what lets an unbounded scene's field find the ground outside its starting ball",
     )
     point_samples: int = Field(1024, ge=1, description="SfM points per step for the point loss")
+    processes: int = Field(
+        1,
+        ge=1,
+        description="training processes, one per machine, joining jax.distributed: above 1 "
+        "the field stage trains on a gang of Ray actors (workers/field_gang.py)",
+    )
 
     @model_validator(mode="after")
     def _levels_agree(self) -> FieldConfig:

@@ -329,6 +329,8 @@ class _JobRun:
         ).remote(stage, self.store.url, self.job_id, self.config, upstream, self.progress_log)
 
     def resources(self, stage: Stage) -> dict[str, float]:
+        if stage.gang is not None and stage.gang(self.config) > 1:
+            return {"num_cpus": 0, "num_gpus": 0}  # its gang's actors hold them
         cpus = self.node_cpus if stage.cpus is None else min(stage.cpus, self.node_cpus)
         return {"num_cpus": cpus, "num_gpus": 1 if stage.gpus and self.has_gpus else 0}
 

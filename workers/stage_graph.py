@@ -28,6 +28,10 @@ from workers.stages import (
 from workers.stages.base import Stage
 
 
+def _field_processes(config) -> int:
+    return config.field.processes
+
+
 def _later_stages() -> tuple[Stage, ...]:
     """simplify .. evaluate: the same stages for both methods (the config picks the appearance
     model, and BOG's simplification decimates and culls: pipeline/config.METHOD_DEFAULTS)."""
@@ -73,6 +77,7 @@ METHODS: dict[str, tuple[Stage, ...]] = {
             config_sections=("method", "data", "field", "seed"),
             cpus=None,
             gpus=True,
+            gang=_field_processes,
         ),
         # Both fan out Ray tasks of their own; the stage task itself mostly waits on them, so it
         # holds no CPU (on a 2-CPU node one held CPU would halve the fan-out).

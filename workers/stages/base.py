@@ -28,6 +28,8 @@ class Stage:
     cpus: CPUs per task, or None for all of one node's (COLMAP's threads, JAX on CPU); 0 for a
         stage that fans out Ray tasks and mostly waits on them.
     gpus: one GPU per task where the cluster has GPUs.
+    gang: for a stage that can train on a gang of Ray actors, how many processes a config asks
+        for; above 1 the actors hold the CPUs and GPUs, and the stage task none.
     version: bump when the stage's outputs change meaning, so old ones are not reused.
     """
 
@@ -38,6 +40,7 @@ class Stage:
     config_sections: tuple[str, ...] = ()
     cpus: int | None = 1
     gpus: bool = False
+    gang: Callable[[ReconstructionConfig], int] | None = None
     version: int = 1
 
     def __post_init__(self):

@@ -8,11 +8,14 @@ a re-run after a lost worker resumes from the last one). Writes:
   field/field.json     what is needed to rebuild the field's specs: background, the scene
                        transform, the train and held-out image names
   field/heldout/*.png  renders of the held-out views
-Figures: steps, resumed_from, sfm_points (the poses stage's sparse points, which the point
-loss pins the surface to; 0 for a NeRF dataset's given cameras), train_psnr (dB, last reporting
-window's batch), heldout_psnr (dB, mean over the held-out views; null without a held-out split),
-per-view PSNR, rays_per_s, and the training curve (`curve`: step, loss and batch PSNR in dB at
-each report of this run).
+With `field.processes` > 1 the training runs as a gang of Ray actors joining `jax.distributed`
+(workers/field_gang.py); the stage task then holds no CPU or GPU of its own.
+Figures: steps, resumed_from, processes and devices (of the training group; with a gang also
+replicas_identical: every process ended with the same parameters), sfm_points (the poses
+stage's sparse points, which the point loss pins the surface to; 0 for a NeRF dataset's given
+cameras), train_psnr (dB, last reporting window's batch), heldout_psnr (dB, mean over the
+held-out views; null without a held-out split), per-view PSNR, rays_per_s, and the training
+curve (`curve`: step, loss and batch PSNR in dB at each report of this run).
 
 Masked or unbounded: a dataset whose images have an alpha channel (NeRF-synthetic) is a masked
 object on `data.background`; anything else (photos) is an unbounded scene with no background
@@ -25,6 +28,7 @@ import io
 import tempfile
 from pathlib import Path
 
+import jax
 import numpy as np
 from PIL import Image
 
@@ -32,7 +36,14 @@ from pipeline.checkpoints import to_bytes
 from pipeline.config import ReconstructionConfig
 from pipeline.dataset import Dataset, images_have_alpha, load_dataset
 from pipeline.ray_batches import pixel_set
-from pipeline.sdf_training import TrainProgress, psnr, render_image, train_sdf_field
+from pipeline.sdf_training import (
+    TrainProgress,
+    TrainResult,
+    build_specs,
+    psnr,
+    render_image,
+    train_sdf_field,
+)
 from workers.artifact_store import ArtifactStore
 from workers.stage_manifest import SCRATCH, job_key
 from workers.stages.ingest import INPUT, TRANSFORMS
@@ -72,15 +83,34 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
     with tempfile.TemporaryDirectory(prefix="kiln-field-") as tmp:
         dataset, background = load_job_dataset(store, job_id, config, Path(tmp))
     images, cameras = dataset.subset(dataset.train)
-    result = train_sdf_field(
-        pixel_set(images, cameras),
-        config.field,
-        background,
-        seed=config.seed,
-        progress=lambda report: progress(TRAIN_SHARE * report.step / report.steps, say(report)),
-        checkpoints=StoreCheckpoints(store, job_key(job_id, f"{FOLDER}/{SCRATCH}")),
-        points=dataset.points,
-    )
+
+    def report(progress_report: TrainProgress) -> None:
+        progress(TRAIN_SHARE * progress_report.step / progress_report.steps, say(progress_report))
+
+    if config.field.processes > 1:
+        from workers.field_gang import train_as_gang  # Ray actors: loaded only for a gang
+
+        gang = train_as_gang(store.url, job_id, config, report)
+        specs = build_specs(config.field, background)
+        result = TrainResult(
+            gang["params"], specs, gang["history"], gang["seconds"], gang["resumed_from"]
+        )
+        group = {
+            "processes": gang["processes"],
+            "devices": gang["devices"],
+            "replicas_identical": len(set(gang["digests"])) == 1,
+        }
+    else:
+        result = train_sdf_field(
+            pixel_set(images, cameras),
+            config.field,
+            background,
+            seed=config.seed,
+            progress=report,
+            checkpoints=StoreCheckpoints(store, job_key(job_id, f"{FOLDER}/{SCRATCH}")),
+            points=dataset.points,
+        )
+        group = {"processes": 1, "devices": jax.device_count()}
     store.put_bytes(
         job_key(job_id, f"{FOLDER}/params.npz"), to_bytes(result.params, config.field.steps)
     )
@@ -90,6 +120,7 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
     return {
         "steps": config.field.steps,
         "resumed_from": result.resumed_from,
+        **group,
         "train_views": len(dataset.train),
         "sfm_points": 0 if dataset.points is None else len(dataset.points),
         "heldout_views": len(dataset.test),
