@@ -91,16 +91,9 @@ def estimate_poses(
     database = work / "database.db"
 
     log = out_dir / "colmap.log"
-    report(0.0, f"extracting SIFT features from {len(names)} photos")
-    with _colmap_step(log, seconds, "extract"):
-        _extract(pycolmap, database, image_dir, config, threads)
-    matcher = _choose_matcher(config, len(names))
-    report(0.3, f"matching features ({matcher})")
-    with _colmap_step(log, seconds, "match"):
-        _match(pycolmap, database, config, matcher, threads)
-    report(0.6, "incremental mapping")
-    with _colmap_step(log, seconds, "map"):
-        model = _map(pycolmap, database, image_dir, work / "sparse", threads, seed)
+    model, matcher = _sparse_model(
+        pycolmap, database, image_dir, work / "sparse", config, threads, seed, log, seconds, report
+    )
     registered = sorted(model.images[i].name for i in model.reg_image_ids())
     _check_registration(registered, names, config)
     report(0.9, f"undistorting {len(registered)} photos")
@@ -158,16 +151,10 @@ def points_for_given_cameras(
     report = progress or (lambda fraction, message: None)
     seconds: dict[str, float] = {}
     database, log = work_dir / "database.db", work_dir / "colmap.log"
-    report(0.0, f"extracting SIFT features from {len(names)} photos for sparse points")
-    with _colmap_step(log, seconds, "extract"):
-        _extract(pycolmap, database, image_dir, config, threads, names)
-    matcher = _choose_matcher(config, len(names))
-    report(0.3, f"matching features ({matcher})")
-    with _colmap_step(log, seconds, "match"):
-        _match(pycolmap, database, config, matcher, threads)
-    report(0.6, "incremental mapping")
-    with _colmap_step(log, seconds, "map"):
-        model = _map(pycolmap, database, image_dir, work_dir / "sparse", threads, seed)
+    model, _ = _sparse_model(
+        pycolmap, database, image_dir, work_dir / "sparse", config, threads, seed, log, seconds,
+        report, names,
+    )  # fmt: skip
     images = [model.images[i] for i in model.reg_image_ids()]
     shared = [image for image in images if image.name in cameras]
     none = np.zeros((0, 3))
@@ -196,6 +183,26 @@ def points_for_given_cameras(
     database.unlink(missing_ok=True)
     report(1.0, note)
     return GivenCameraPoints(points, len(shared), residual, note, seconds)
+
+
+def _sparse_model(
+    pycolmap, database, image_dir, sparse_dir, config, threads, seed, log, seconds, report,
+    names: list[str] | None = None,
+):  # fmt: skip
+    """Extraction, matching and incremental mapping into `database`: (largest model, matcher).
+    `names`: the photos, relative to `image_dir` (default: every photo in it)."""
+    count = len(names) if names else len(list_photos(image_dir))
+    report(0.0, f"extracting SIFT features from {count} photos")
+    with _colmap_step(log, seconds, "extract"):
+        _extract(pycolmap, database, image_dir, config, threads, names)
+    matcher = _choose_matcher(config, count)
+    report(0.3, f"matching features ({matcher})")
+    with _colmap_step(log, seconds, "match"):
+        _match(pycolmap, database, config, matcher, threads)
+    report(0.6, "incremental mapping")
+    with _colmap_step(log, seconds, "map"):
+        model = _map(pycolmap, database, image_dir, sparse_dir, threads, seed)
+    return model, matcher
 
 
 def _centre(image) -> np.ndarray:

@@ -59,27 +59,16 @@ class FieldProcess:
         data_parallel.init_process(coordinator, count, rank)
         import jax
 
-        from pipeline.ray_batches import pixel_set
-        from pipeline.sdf_training import train_sdf_field
         from workers.artifact_store import open_store
-        from workers.stage_manifest import SCRATCH, job_key
-        from workers.stages.field import FOLDER, StoreCheckpoints, load_job_dataset
+        from workers.stages.field import load_job_dataset, train_on
 
         store = open_store(store_url)
         with tempfile.TemporaryDirectory(prefix="kiln-field-") as tmp:
             dataset, background = load_job_dataset(store, job_id, config, Path(tmp))
-        images, cameras = dataset.subset(dataset.train)
         try:
-            result = train_sdf_field(
-                pixel_set(images, cameras),
-                config.field,
-                background,
-                seed=config.seed,
-                progress=progress if rank == 0 else None,
-                checkpoints=StoreCheckpoints(store, job_key(job_id, f"{FOLDER}/{SCRATCH}")),
-                mesh=data_parallel.data_mesh(),
-                points=dataset.points,
-            )
+            report = progress if rank == 0 else None
+            mesh = data_parallel.data_mesh()
+            result = train_on(store, job_id, config, dataset, background, report, mesh)
             params = jax.tree_util.tree_map(data_parallel.host_value, result.params)
             devices = jax.device_count()
         finally:

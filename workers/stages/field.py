@@ -82,7 +82,6 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
     """Train the field, render the held-out views; returns the figures."""
     with tempfile.TemporaryDirectory(prefix="kiln-field-") as tmp:
         dataset, background = load_job_dataset(store, job_id, config, Path(tmp))
-    images, cameras = dataset.subset(dataset.train)
 
     def report(progress_report: TrainProgress) -> None:
         progress(TRAIN_SHARE * progress_report.step / progress_report.steps, say(progress_report))
@@ -101,15 +100,7 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
             "replicas_identical": len(set(gang["digests"])) == 1,
         }
     else:
-        result = train_sdf_field(
-            pixel_set(images, cameras),
-            config.field,
-            background,
-            seed=config.seed,
-            progress=report,
-            checkpoints=StoreCheckpoints(store, job_key(job_id, f"{FOLDER}/{SCRATCH}")),
-            points=dataset.points,
-        )
+        result = train_on(store, job_id, config, dataset, background, report)
         group = {"processes": 1, "devices": jax.device_count()}
     store.put_bytes(
         job_key(job_id, f"{FOLDER}/params.npz"), to_bytes(result.params, config.field.steps)
@@ -135,6 +126,24 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
             "psnr": [float(h.psnr) for h in history],
         },
     }
+
+
+def train_on(
+    store: ArtifactStore, job_id: str, config, dataset: Dataset, background, progress, mesh=None
+) -> TrainResult:
+    """`train_sdf_field` on the dataset's train split, with its SfM points, checkpointing to
+    the stage's scratch folder; `mesh` spans the devices of a gang's processes."""
+    images, cameras = dataset.subset(dataset.train)
+    return train_sdf_field(
+        pixel_set(images, cameras),
+        config.field,
+        background,
+        seed=config.seed,
+        progress=progress,
+        checkpoints=StoreCheckpoints(store, job_key(job_id, f"{FOLDER}/{SCRATCH}")),
+        mesh=mesh,
+        points=dataset.points,
+    )
 
 
 def load_job_dataset(
