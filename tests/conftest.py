@@ -13,6 +13,34 @@ from typing import NoReturn
 import pytest
 from moto.server import ThreadedMotoServer
 
+# The longest modules (whole jobs, multi-process training, COLMAP on lego), longest first. They
+# are collected first so that `make test`'s processes (pytest-xdist, a module each at a time)
+# start them early and finish on short modules, instead of one process running a whole-job
+# module alone at the end.
+LONGEST_FIRST = (
+    "tests/workers/test_job_driver.py",
+    "tests/workers/test_bog_job.py",
+    "tests/services/test_end_to_end.py",
+    "tests/workers/test_field_gang.py",
+    "tests/services/test_cli_reconstruct.py",
+    "tests/services/test_driver_restart.py",
+    "tests/pipeline/test_sdf_training.py",
+    "tests/pipeline/test_poses.py",
+    "tests/pipeline/test_opacity_training.py",
+    "tests/services/test_cancel.py",
+    "tests/pipeline/test_data_parallel.py",
+)
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+
+    def order(item) -> int:
+        path = Path(str(item.fspath)).relative_to(config.rootpath).as_posix()
+        return rank.get(path, len(rank))
+
+    items.sort(key=order)  # stable: the rest keep their order
+
 
 def _in_ci() -> bool:
     return os.environ.get("CI", "").lower() in ("1", "true", "yes")

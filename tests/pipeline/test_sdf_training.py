@@ -146,8 +146,9 @@ def test_sfm_points_pull_every_levels_zero_set_through_them(tiny_config):
     images, cameras = sphere_scene()
     batch = sample_batch(jax.random.PRNGKey(1), pixel_set(images, cameras), 64)
     key = jax.random.PRNGKey(2)
-    with_points, parts = loss_fn(params, specs, tiny_config, batch, key, 0.5, points)
-    without, parts_without = loss_fn(params, specs, tiny_config, batch, key, 0.5, None)
+    loss = jax.jit(loss_fn, static_argnums=(1, 2))
+    with_points, parts = loss(params, specs, tiny_config, batch, key, 0.5, points)
+    without, parts_without = loss(params, specs, tiny_config, batch, key, 0.5, None)
     assert "points" in parts and "points" not in parts_without
     np.testing.assert_allclose(
         with_points - without, tiny_config.point_weight * parts["points"], rtol=1e-4, atol=1e-7

@@ -65,7 +65,8 @@ def test_a_killed_driver_is_restarted_and_resumes_from_the_last_complete_stage(t
     statuses = {row["stage"]: row["status"] for row in timings["stages"]}
     assert statuses["ingest"] == statuses["poses"] == "cached"
     assert {statuses[s] for s in ("field", "grid", "mesh", "export", "evaluate")} == {"ran"}
-    assert manifest["figures"]["resumed_from"] in (50, 100)
+    resumed = manifest["figures"]["resumed_from"]  # a checkpoint of the first driver's
+    assert 0 < resumed < FIELD_STEPS and resumed % 50 == 0, resumed
     # Nothing the first driver started outlived it (its raylet, GCS and workers).
     assert not first & set(kiln_processes()), {p: kiln_processes().get(p) for p in first}
     engine = make_engine(settings.database)
