@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 from services.api.app import create_app
 from services.job_database import JobRepository, make_engine
 from tests.services.test_api import auth, keys, make_settings, new_job, put_files
-from tests.services.test_cancel import kiln_processes
+from tests.services.test_cancel import alive, job_processes
 from tests.workers.test_job_driver import SETTINGS, write_sphere_dataset
 
 FIELD_STEPS = 300
@@ -40,7 +40,6 @@ def test_a_killed_driver_is_restarted_and_resumes_from_the_last_complete_stage(t
     files |= {p.name: p.read_bytes() for p in sorted((folder / "images").iterdir())}
     settings = make_settings(tmp_path)
     token, _, _ = keys(settings)
-    before = set(kiln_processes())
     with TestClient(create_app(settings)) as client:
         overrides = [*SETTINGS, f"field.steps={FIELD_STEPS}"]
         job_id = new_job(client, token, overrides=overrides)["id"]
@@ -51,8 +50,8 @@ def test_a_killed_driver_is_restarted_and_resumes_from_the_last_complete_stage(t
             client, token, job_id, lambda s: s["stage"] == "field" and s["percent"] >= 30, 240
         )
         assert training["state"] == "running", training
-        first = set(kiln_processes()) - before
-        (driver,) = [p for p in first if "workers.job_process" in kiln_processes().get(p, "")]
+        driver = client.app.state.dispatcher.running[job_id].process.pid
+        first = job_processes(client, job_id)
         os.kill(driver, signal.SIGKILL)
         final = wait_for(
             client, token, job_id, lambda s: s["state"] not in ("queued", "running"), 400
@@ -68,7 +67,7 @@ def test_a_killed_driver_is_restarted_and_resumes_from_the_last_complete_stage(t
     resumed = manifest["figures"]["resumed_from"]  # a checkpoint of the first driver's
     assert 0 < resumed < FIELD_STEPS and resumed % 50 == 0, resumed
     # Nothing the first driver started outlived it (its raylet, GCS and workers).
-    assert not first & set(kiln_processes()), {p: kiln_processes().get(p) for p in first}
+    assert not alive(first), alive(first)
     engine = make_engine(settings.database)
     try:
         assert JobRepository(engine).job(job_id).attempts == 2
