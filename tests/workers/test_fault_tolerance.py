@@ -1,9 +1,12 @@
 """Lost workers on a real two-node Ray cluster (a head and a second node, both on 127.0.0.1)."""
 
+import contextlib
 import os
+import signal
 import socket
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -49,7 +52,46 @@ def cluster(tmp_path_factory):
         yield tmp_path_factory.mktemp("faults")
         ray.shutdown()
     finally:
-        subprocess.run([RAY, "stop", "--force"], capture_output=True, timeout=120)
+        stop_cluster(port)
+
+
+def stop_cluster(port: int, timeout_s: float = 30.0) -> None:
+    """End this cluster's processes only: those whose command line names its GCS port. Not
+    `ray stop`, which ends every Ray on the machine, the suite's other processes' among them.
+    Their workers exit with their raylet."""
+    marks = (f":{port} ", f"={port} ")  # the GCS address or port among its arguments
+
+    def ours() -> list[int]:
+        found = []
+        for entry in Path("/proc").iterdir():
+            if not entry.name.isdigit() or int(entry.name) == os.getpid():
+                continue
+            try:
+                raw = (entry / "cmdline").read_bytes()
+            except OSError:
+                continue
+            command = raw.replace(b"\0", b" ").decode(errors="replace") + " "
+            if "ray" in command and any(mark in command for mark in marks):
+                found.append(int(entry.name))
+        return found
+
+    # `ray start` puts a node's processes in a process group of their own (not this one's):
+    # ending the groups also ends the agents, whose command lines no longer name the port.
+    groups = set()
+    for pid in ours():
+        with contextlib.suppress(ProcessLookupError):
+            groups.add(os.getpgid(pid))
+    groups.discard(os.getpgrp())
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        for pid in ours():
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, sig)
+        for group in groups:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(group, sig)
+        deadline = time.monotonic() + timeout_s / 2
+        while ours() and time.monotonic() < deadline:
+            time.sleep(0.2)
 
 
 @dataclass(frozen=True)
