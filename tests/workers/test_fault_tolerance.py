@@ -92,6 +92,11 @@ def stop_cluster(port: int, timeout_s: float = 30.0) -> None:
         deadline = time.monotonic() + timeout_s / 2
         while ours() and time.monotonic() < deadline:
             time.sleep(0.2)
+    # `ray start --head` leaves the address of its cluster for any later bare `ray.init()`.
+    current = Path("/tmp/ray/ray_current_cluster")
+    with contextlib.suppress(OSError):
+        if current.read_text().strip().endswith(f":{port}"):
+            current.unlink()
 
 
 @dataclass(frozen=True)

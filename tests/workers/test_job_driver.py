@@ -92,7 +92,7 @@ def start_local_ray(tmp_path_factory) -> None:
     cache.mkdir(exist_ok=True)
     with pytest.MonkeyPatch.context() as env:
         env.setenv("JAX_COMPILATION_CACHE_DIR", str(cache))
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
 
 
 def write_sphere_dataset(folder: Path, views: int = 12, size: int = 40) -> Path:
