@@ -21,6 +21,11 @@ x-s3-env: &s3-env
   AWS_SECRET_ACCESS_KEY: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD in .env}
   AWS_DEFAULT_REGION: us-east-1
 
+# Ray (2.61 on) authenticates every connection to a cluster with one shared token: the API's
+# Jobs API client and every Ray node hold the same one.
+x-ray-token: &ray-token
+  RAY_AUTH_TOKEN: ${RAY_AUTH_TOKEN:?set RAY_AUTH_TOKEN in .env}
+
 x-ray-node: &ray-node
   image: kiln-worker:latest
   build:
@@ -29,8 +34,10 @@ x-ray-node: &ray-node
   shm_size: ${RAY_SHM_SIZE:-2gb}
   restart: unless-stopped
   environment:
-    <<: *s3-env
+    <<: [*s3-env, *ray-token]
     RAY_HEAD_ADDRESS: ray-head:6379
+    # Prometheus scrapes the nodes' metrics without the token (they stay on the stack's network).
+    RAY_AUTH_SKIP_METRICS: "1"
   healthcheck:
     # The raylet's health, as the node's dashboard agent reports it (KubeRay probes the same).
     test: ["CMD-SHELL", "wget -q -O- http://127.0.0.1:52365/api/local_raylet_healthz | grep -q success"]
@@ -48,13 +55,14 @@ services:
     command: ["kiln", "serve", "--host", "0.0.0.0", "--port", "8000"]
     restart: unless-stopped
     environment:
-      <<: *s3-env
+      <<: [*s3-env, *ray-token]
       KILN_ENVIRONMENT: production
       # yamllint disable-line rule:line-length
       KILN_DATABASE_URL: postgresql+psycopg://${POSTGRES_USER:-kiln}:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD in .env}@postgres:5432/${POSTGRES_DB:-kiln}
       KILN_STORE_URL: s3://${S3_BUCKET:-kiln}
-      # Ray Client: the job drivers this container starts run their stages on the cluster.
-      KILN_RAY_ADDRESS: ray://ray-head:10001
+      # Cluster mode: each job's driver is a Ray job on the cluster (submitted to the head's
+      # Jobs API), so restarting this container does not stop a job.
+      KILN_RAY_JOBS_ADDRESS: http://ray-head:8265
       KILN_VIEWER_SECRET: ${KILN_VIEWER_SECRET:?set KILN_VIEWER_SECRET in .env}
       KILN_MAX_CONCURRENT_JOBS: ${KILN_MAX_CONCURRENT_JOBS:-2}
       KILN_DATA_DIR: /var/lib/kiln

@@ -1,50 +1,56 @@
 """The dispatcher: queued jobs to drivers, at most `max_concurrent_jobs` at once.
 
-Each claimed job runs as a child process, `python -m workers.job_process` (the API process
-never loads JAX or runs a stage), whose JSON lines update the job's stage, percent and
-heartbeat in the database. Claiming is an atomic state change in the database
-(`JobRepository.claim_next`), so two API replicas never start one job. A job whose driver
-stops heartbeating for `heartbeat_timeout_s` (its host died) is requeued and resumes: the
-driver skips the stages that completed. A driver killed by a signal before it reported a
-result (out of memory, a killed process) is requeued the same way, until the job has had
-`driver_runs` drivers; what it left in its process group (its local Ray) is ended first. A
-driver that exits with a status of its own is a bug, reported as the job's failure. Cancelling
-ends the child with SIGTERM (its Ray tasks are cancelled with it) and, after 5 s, SIGKILL.
+Each claimed job gets a driver, `python -m workers.job_process` (the API process never loads
+JAX or runs a stage), whose JSON lines update the job's stage, percent and heartbeat in the
+database (services/job_drivers.py):
+- embedded (and with `KILN_RAY_ADDRESS`): a child process of this one (`LocalDriver`);
+- cluster mode (`KILN_RAY_JOBS_ADDRESS`): a Ray job on the cluster (`ClusterDriver`), recorded
+  as the job's `driver_id`. It outlives this process: stopping the dispatcher releases its jobs
+  (`JobRepository.release`) and the next dispatcher to start, here or in another replica,
+  follows them again (`JobRepository.adopt`; also those of a dispatcher silent for
+  `heartbeat_timeout_s`).
+
+Claiming is an atomic state change in the database (`JobRepository.claim_next`), so two API
+replicas never start one job. A local driver that stops heartbeating for `heartbeat_timeout_s`
+(its host died) is requeued and resumes: the driver skips the stages that completed. A driver
+ended from outside before it reported a result (a signal: out of memory, a killed process; on
+the cluster also the loss of its node) is requeued the same way, until the job has had
+`driver_runs` drivers. A driver that exits with a status of its own is a bug, reported as the
+job's failure. Cancelling stops the driver (SIGTERM: its Ray tasks are cancelled with it; after
+a few seconds SIGKILL).
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import os
-import signal
-import subprocess
 import sys
 import tempfile
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from pipeline.config import resolve
 from services.job_database import JobRecord, JobRepository
+from services.job_drivers import ClusterDriver, Ended, LocalDriver, jobs_client
 from services.settings import Settings
 
 log = logging.getLogger("kiln.dispatcher")
 POLL_S = 0.5
-KILL_AFTER_S = 5.0
+# After the cluster's Jobs API failed to take a job, claim nothing for this long.
+CLUSTER_RETRY_S = 10.0
 
 
 @dataclass
 class _Running:
     job_id: str
-    process: subprocess.Popen
-    config_path: Path
-    stderr_path: Path
+    driver: LocalDriver | ClusterDriver
+    config_path: Path | None = None
     cancelled: bool = False
-    result: dict | None = None
-    reader: threading.Thread | None = field(default=None, repr=False)
+    unreachable_since: float | None = None
 
 
 class Dispatcher:
@@ -66,6 +72,12 @@ class Dispatcher:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
+        self._client: Any = None  # the Ray Jobs API client, in cluster mode
+        self._cluster_down_until = 0.0
+
+    @property
+    def cluster_mode(self) -> bool:
+        return self.settings.ray_jobs_address is not None
 
     # --- lifecycle ------------------------------------------------------------------------
 
@@ -74,24 +86,37 @@ class Dispatcher:
         self._thread.start()
 
     def stop(self) -> None:
-        """Stop claiming; running drivers are ended (their jobs go back to the queue and
-        resume when a dispatcher next runs)."""
+        """Stop claiming. Local drivers are ended (their jobs go back to the queue and resume
+        when a dispatcher next runs); cluster drivers run on, released to the next one."""
         self._stop.set()
         if self._thread:
             self._thread.join(timeout=10)
         with self._lock:
             running = list(self.running.values())
+            self.running.clear()
         for run in running:
-            _terminate(run.process)
-            self.repository.requeue(run.job_id)
+            if run.driver.detach():
+                self.repository.release(run.job_id)
+                log.info("job %s: its driver %s runs on, released", run.job_id, run.driver.id)
+            else:
+                self.repository.requeue(run.job_id)
+            if run.config_path:
+                run.config_path.unlink(missing_ok=True)
 
     def cancel(self, job_id: str) -> None:
         """End the job's driver if this dispatcher runs it (the caller marked it cancelled)."""
         with self._lock:
             run = self.running.get(job_id)
         if run is not None:
-            run.cancelled = True
-            _terminate(run.process)
+            self._stop_driver(run)
+
+    def _stop_driver(self, run: _Running) -> None:
+        run.cancelled = True
+        try:
+            run.driver.stop()
+        except Exception as error:  # noqa: BLE001  (the cluster did not answer: the next tick retries)
+            run.cancelled = False
+            log.warning("job %s: stopping its driver failed: %s", run.job_id, error)
 
     # --- the loop ---------------------------------------------------------------------------
 
@@ -104,91 +129,134 @@ class Dispatcher:
             self._stop.wait(POLL_S)
 
     def _tick(self) -> None:
-        for job_id in self.repository.requeue_stale(self.settings.heartbeat_timeout_s):
+        timeout = self.settings.heartbeat_timeout_s
+        for job_id in self.repository.requeue_stale(timeout, self.cluster_mode):
             log.warning("job %s lost its driver's heartbeat: requeued", job_id)
+        if self.cluster_mode and time.monotonic() >= self._cluster_down_until:
+            for job in self.repository.adopt(self.worker_id, timeout):
+                self._follow(job)
         with self._lock:
             running = list(self.running.values())
         for run in running:
-            if run.process.poll() is None:
+            ended = self._poll(run)
+            if ended is None:
                 self.repository.heartbeat(run.job_id)
                 if not run.cancelled and self.repository.cancel_requested(run.job_id):
-                    run.cancelled = True
-                    _terminate(run.process)
+                    self._stop_driver(run)
             else:
-                self._settle(run)
+                self._settle(run, ended)
         while len(self.running) < self.settings.max_concurrent_jobs:
+            if self.cluster_mode and time.monotonic() < self._cluster_down_until:
+                break
             job = self.repository.claim_next(self.worker_id)
             if job is None:
                 break
-            self._launch(job)
+            if not self._launch(job):
+                break
             if self.on_claimed:
                 self.on_claimed(job)
 
-    def _launch(self, job: JobRecord) -> None:
+    def _poll(self, run: _Running) -> Ended | None:
+        """How the driver ended, None while it runs. A cluster that does not answer for
+        `heartbeat_timeout_s` counts as the driver's loss (the job is requeued)."""
+        try:
+            ended = run.driver.poll()
+        except Exception as error:  # noqa: BLE001  (the Jobs API did not answer)
+            now = time.monotonic()
+            run.unreachable_since = run.unreachable_since or now
+            silent = now - run.unreachable_since
+            if silent < self.settings.heartbeat_timeout_s:
+                log.warning("job %s: its cluster driver did not answer: %s", run.job_id, error)
+                return None
+            return Ended(
+                None,
+                killed="the loss of its cluster",
+                why=f"its cluster did not answer for {silent:.0f} s ({error})",
+            )
+        run.unreachable_since = None
+        return ended
+
+    def _command(self, job: JobRecord) -> tuple[list[str], Path | None]:
         config = resolve(job.preset, method=job.method, assignments=list(job.overrides))
+        store = ["--store", self.settings.store, "--job", job.id]
+        restart = ["--from-stage", job.restart_from] if job.restart_from else []
+        if self.cluster_mode:  # the config travels inline: the cluster sees no file of ours
+            argv = [self.settings.ray_jobs_python, "-m", "workers.job_process", *store]
+            return [*argv, "--config-json", config.model_dump_json(), *restart], None
         handle = tempfile.NamedTemporaryFile("w", suffix=".json", prefix="kiln-job-", delete=False)
         with handle:
             handle.write(config.model_dump_json())
-        command = [
-            sys.executable, "-m", "workers.job_process",
-            "--store", self.settings.store, "--job", job.id, "--config", handle.name,
-        ]  # fmt: skip
-        if job.restart_from:
-            command += ["--from-stage", job.restart_from]
-        env = dict(os.environ)
-        if self.settings.ray_address:
-            env["RAY_ADDRESS"] = self.settings.ray_address
-        # The driver's stderr (Ray's and Python's complaints, a traceback) is kept per job, so a
-        # driver that dies without a result still says why.
-        stderr_path = self.settings.data_dir / "drivers" / f"{job.id}.stderr"
-        stderr_path.parent.mkdir(parents=True, exist_ok=True)
-        with stderr_path.open("wb") as stderr:
-            process = subprocess.Popen(
-                command, stdout=subprocess.PIPE, stderr=stderr, text=True, env=env,
-                start_new_session=True,
-            )  # fmt: skip
-        run = _Running(job.id, process, Path(handle.name), stderr_path)
-        run.reader = threading.Thread(target=self._read, args=(run,), daemon=True)
-        run.reader.start()
-        with self._lock:
-            self.running[job.id] = run
-        log.info("job %s: driver started (pid %d)", job.id, process.pid)
+        argv = [sys.executable, "-m", "workers.job_process", *store, "--config", handle.name]
+        return [*argv, *restart], Path(handle.name)
 
-    def _read(self, run: _Running) -> None:
-        assert run.process.stdout is not None
-        for line in run.process.stdout:
+    def _launch(self, job: JobRecord) -> bool:
+        """Start the claimed job's driver; False (and the job requeued) if the cluster did not
+        take it."""
+        argv, config_path = self._command(job)
+        events = self._events(job.id)
+        if self.cluster_mode:
+            submission_id = f"kiln-{job.id}-{job.attempts}"
             try:
-                event = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if event.get("event") == "progress" and event.get("status") == "running":
-                self.repository.set_progress(run.job_id, event["stage"], 100 * event["fraction"])
-            elif event.get("event") == "result":
-                run.result = event
+                driver: LocalDriver | ClusterDriver = ClusterDriver.submit(
+                    self._jobs_client(), submission_id, argv, events, job.id
+                )
+            except Exception as error:  # noqa: BLE001  (the cluster is down or refused it)
+                log.warning("job %s: the cluster did not take its driver (%s); requeued, "
+                            "next try in %.0f s", job.id, error, CLUSTER_RETRY_S)  # fmt: skip
+                self.repository.requeue(job.id)
+                self._cluster_down_until = time.monotonic() + CLUSTER_RETRY_S
+                return False
+            self.repository.set_driver(job.id, submission_id)
+        else:
+            env = dict(os.environ)
+            if self.settings.ray_address:
+                env["RAY_ADDRESS"] = self.settings.ray_address
+            stderr_path = self.settings.data_dir / "drivers" / f"{job.id}.stderr"
+            driver = LocalDriver(argv, env, stderr_path, events)
+        with self._lock:
+            self.running[job.id] = _Running(job.id, driver, config_path)
+        log.info("job %s: driver started (%s)", job.id, driver.id)
+        return True
 
-    def _settle(self, run: _Running) -> None:
-        if run.reader:
-            run.reader.join(timeout=5)
+    def _follow(self, job: JobRecord) -> None:
+        """Follow a cluster driver another dispatcher started (`adopt` gave it to this one)."""
+        try:
+            driver = ClusterDriver.attach(self._jobs_client(), job.driver_id, self._events(job.id))
+        except Exception as error:  # noqa: BLE001
+            log.warning("job %s: cannot reach its cluster driver yet: %s", job.id, error)
+            self.repository.release(job.id)
+            self._cluster_down_until = time.monotonic() + CLUSTER_RETRY_S
+            return
+        with self._lock:
+            self.running[job.id] = _Running(job.id, driver)
+        log.info("job %s: following its driver %s", job.id, driver.id)
+
+    def _jobs_client(self) -> Any:
+        if self._client is None:
+            self._client = jobs_client(self.settings.ray_jobs_address)
+        return self._client
+
+    def _events(self, job_id: str) -> Callable[[dict], None]:
+        def on_event(event: dict) -> None:
+            if event.get("event") == "progress" and event.get("status") == "running":
+                self.repository.set_progress(job_id, event["stage"], 100 * event["fraction"])
+
+        return on_event
+
+    def _settle(self, run: _Running, ended: Ended) -> None:
         with self._lock:
             self.running.pop(run.job_id, None)
-        run.config_path.unlink(missing_ok=True)
-        result = run.result
-        code = run.process.returncode
-        if result is None and not run.cancelled:
-            _end_group(run.process.pid)  # its local Ray, if it left one
+        if run.config_path:
+            run.config_path.unlink(missing_ok=True)
+        result = ended.result
         if run.cancelled:
             self.repository.finish(run.job_id, "cancelled", error="cancelled on request")
-        elif result is None and code < 0 and self._rerun_killed(run.job_id, -code):
+        elif result is None and ended.killed and self._rerun_killed(run.job_id, ended):
             return
         elif result is None:
-            why = _last_line(run.stderr_path)
-            self.repository.finish(
-                run.job_id,
-                "failed",
-                error=_exit_description(code)
-                + (f": {why}" if why else "")
-                + f" (its stderr: {run.stderr_path})",
-            )
+            allowed = " (every run allowed)" if ended.killed else ""
+            error = f"the job's driver {ended.why}{allowed}"
+            self.repository.finish(run.job_id, "failed", error=error)
         elif result["status"] == "succeeded":
             self.repository.finish(run.job_id, "succeeded")
         elif result["status"] == "incomplete":
@@ -207,17 +275,18 @@ class Dispatcher:
         if self.on_finished:
             self.on_finished(run.job_id)
 
-    def _rerun_killed(self, job_id: str, signum: int) -> bool:
-        """Requeue a job whose driver a signal killed, if it has runs left; whether it did."""
+    def _rerun_killed(self, job_id: str, ended: Ended) -> bool:
+        """Requeue a job whose driver was ended from outside, if it has runs left; whether it
+        did."""
         job = self.repository.job(job_id)
         if job is None or job.attempts >= self.settings.driver_runs:
             return False
         if not self.repository.requeue(job_id):
             return False
         log.warning(
-            "job %s: its driver was killed (%s); requeued for run %d of %d, which resumes "
-            "from the last complete stage",
-            job_id, _signal_name(signum), job.attempts + 1, self.settings.driver_runs,
+            "job %s: its driver was %s; requeued for run %d of %d, which resumes from the last "
+            "complete stage",
+            job_id, ended.why, job.attempts + 1, self.settings.driver_runs,
         )  # fmt: skip
         return True
 
@@ -229,49 +298,3 @@ class Dispatcher:
                 return True
             time.sleep(0.1)
         return not self.running
-
-
-def _terminate(process: subprocess.Popen) -> None:
-    """SIGTERM to the driver's process group, SIGKILL if it has not gone in KILL_AFTER_S."""
-    if process.poll() is not None:
-        return
-    try:
-        os.killpg(process.pid, 15)
-        process.wait(timeout=KILL_AFTER_S)
-    except subprocess.TimeoutExpired:
-        os.killpg(process.pid, 9)
-    except ProcessLookupError:
-        pass
-
-
-def _end_group(pgid: int) -> None:
-    """SIGKILL whatever is left in a dead driver's process group (it led one)."""
-    try:
-        os.killpg(pgid, signal.SIGKILL)
-    except (ProcessLookupError, PermissionError):
-        pass
-
-
-def _signal_name(signum: int) -> str:
-    try:
-        return signal.Signals(signum).name
-    except ValueError:
-        return f"signal {signum}"
-
-
-def _exit_description(code: int) -> str:
-    if code < 0:
-        return f"the job's driver was killed by {_signal_name(-code)} (every run allowed)"
-    return f"the job's driver exited with status {code}"
-
-
-def _last_line(path: Path, limit: int = 300) -> str:
-    """The last non-blank line of a file (a traceback's exception), at most `limit` chars."""
-    try:
-        with path.open("rb") as file:
-            file.seek(max(0, path.stat().st_size - 8192))
-            lines = file.read().decode("utf-8", "replace").splitlines()
-    except OSError:
-        return ""
-    last = next((line.strip() for line in reversed(lines) if line.strip()), "")
-    return last[:limit]

@@ -29,7 +29,18 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Engine, create_engine, delete, event, func, inspect, select, text, update
+from sqlalchemy import (
+    Engine,
+    create_engine,
+    delete,
+    event,
+    func,
+    inspect,
+    or_,
+    select,
+    text,
+    update,
+)
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
@@ -479,12 +490,53 @@ class JobRepository:
                     state="running",
                     attempts=Job.attempts + 1,
                     worker_id=worker_id,
+                    driver_id=None,
                     started_at=now,
                     heartbeat_at=now,
                     updated_at=now,
                 )
                 if claimed:
                     return _job_record(session.get(Job, job_id, populate_existing=True))
+
+    def set_driver(self, job_id: str, driver_id: str) -> bool:
+        """Record the Ray job that runs the running job's driver on the cluster."""
+        now = self._clock()
+        return self._transition(job_id, ("running",), now, driver_id=driver_id, heartbeat_at=now)
+
+    def release(self, job_id: str) -> bool:
+        """The running job's dispatcher stops following its cluster driver, which runs on: the
+        next dispatcher to look (`adopt`) follows it without waiting for its heartbeat to age.
+        False if the job is not running on a cluster driver."""
+        query = (
+            update(Job)
+            .where(Job.id == job_id, Job.state == "running", Job.driver_id.is_not(None))
+            .values(worker_id=None, updated_at=self._clock())
+            .execution_options(synchronize_session=False)
+        )
+        with self._begin() as session:
+            return session.execute(query).rowcount == 1
+
+    def adopt(self, worker_id: str, older_than_s: float) -> list[JobRecord]:
+        """Running jobs whose driver runs on the cluster (a `driver_id`) and that no dispatcher
+        follows (released, or silent for `older_than_s`), now followed by `worker_id`."""
+        now = self._clock()
+        orphaned = (
+            Job.state == "running",
+            Job.driver_id.is_not(None),
+            or_(Job.worker_id.is_(None), Job.heartbeat_at < now - timedelta(seconds=older_than_s)),
+        )
+        adopted = []
+        with self._begin() as session:
+            for job_id in session.scalars(select(Job.id).where(*orphaned).order_by(Job.id)):
+                taken = session.execute(
+                    update(Job)
+                    .where(Job.id == job_id, *orphaned)
+                    .values(worker_id=worker_id, heartbeat_at=now, updated_at=now)
+                    .execution_options(synchronize_session=False)
+                )
+                if taken.rowcount == 1:
+                    adopted.append(_job_record(session.get(Job, job_id, populate_existing=True)))
+        return adopted
 
     def heartbeat(self, job_id: str) -> bool:
         """Record that the running job's worker is alive; False if it is not running."""
@@ -556,16 +608,22 @@ class JobRepository:
             started_at=None,
             finished_at=None,
             worker_id=None,
+            driver_id=None,
         )
 
-    def requeue_stale(self, older_than_s: float) -> list[str]:
+    def requeue_stale(self, older_than_s: float, keep_cluster_drivers: bool = False) -> list[str]:
         """Running jobs whose heartbeat is older than `older_than_s` seconds -> queued.
 
         Returns the requeued ids, which keep their place in the queue (their `queued_at`) so a
         driver resumes them first. A stale job whose cancel was requested is cancelled instead.
+        With `keep_cluster_drivers`, jobs whose driver runs on the cluster are left to `adopt`:
+        their driver may well be alive, and a second one must not start beside it.
         """
         now = self._clock()
-        return self._requeue_running(now, Job.heartbeat_at < now - timedelta(seconds=older_than_s))
+        stale = [Job.heartbeat_at < now - timedelta(seconds=older_than_s)]
+        if keep_cluster_drivers:
+            stale.append(Job.driver_id.is_(None))
+        return self._requeue_running(now, *stale)
 
     def requeue(self, job_id: str) -> bool:
         """running -> queued now (its driver was stopped on purpose), as `requeue_stale` does."""
@@ -583,7 +641,7 @@ class JobRepository:
             requeued = session.scalars(
                 update(Job)
                 .where(*running)
-                .values(state="queued", worker_id=None, updated_at=now)
+                .values(state="queued", worker_id=None, driver_id=None, updated_at=now)
                 .returning(Job.id)
                 .execution_options(synchronize_session=False)
             )

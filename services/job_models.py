@@ -117,6 +117,8 @@ class Job(Base):
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
     restart_from: Mapped[str | None] = mapped_column(String(64))
+    # Cluster mode: the Ray job (its submission id) running this job's driver.
+    driver_id: Mapped[str | None] = mapped_column(String(200))
     upload_bytes: Mapped[int] = mapped_column(BigInteger, default=0)
     upload_files: Mapped[int] = mapped_column(Integer, default=0)
 
@@ -207,6 +209,7 @@ class JobRecord:
     restart_from: str | None
     upload_bytes: int
     upload_files: int
+    driver_id: str | None = None
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,9 @@
 Embedded defaults need no set-up: `KILN_DATA_DIR` (./kiln-data) holds the SQLite job database
 and the directory artifact store, and jobs run on a local Ray. A deployment points
 `KILN_DATABASE_URL` at PostgreSQL, `KILN_STORE_URL` at S3 (`s3://bucket/prefix`, with the
-usual AWS variables and `KILN_S3_ENDPOINT_URL`) and `KILN_RAY_ADDRESS` at a cluster.
+usual AWS variables and `KILN_S3_ENDPOINT_URL`) and `KILN_RAY_JOBS_ADDRESS` at a Ray cluster's
+Jobs API (each job's driver runs on the cluster) or `KILN_RAY_ADDRESS` at a cluster the drivers
+beside the API send their stages to.
 Outside `KILN_ENVIRONMENT=development` the embedded database and store are refused, and a
 viewer-link secret (`KILN_VIEWER_SECRET`, shared by every replica) is required.
 """
@@ -26,7 +28,21 @@ class Settings(BaseSettings):
     data_dir: Path = Path("kiln-data")
     database_url: str | None = None
     store_url: str | None = None
-    ray_address: str | None = None
+    ray_address: str | None = Field(
+        None,
+        description="the Ray cluster a job's driver, run beside the API, sends its stages to "
+        "(RAY_ADDRESS: ray://HEAD:10001 through Ray Client, or a GCS address on a Ray node)",
+    )
+    ray_jobs_address: str | None = Field(
+        None,
+        pattern=r"^https?://",
+        description="cluster mode: each job's driver is a Ray job submitted to the cluster "
+        "through the Ray Jobs API at this address (http://HEAD:8265), so it runs there and "
+        "outlives an API restart; takes precedence over ray_address",
+    )
+    ray_jobs_python: str = Field(
+        "python", description="the cluster's Python that runs `-m workers.job_process`"
+    )
     max_concurrent_jobs: int = Field(1, ge=1)
     max_file_bytes: int = Field(100 * MB, ge=1, description="one photo")
     max_upload_bytes: int = Field(8 * 1024 * MB, ge=1, description="one job's photos in all")

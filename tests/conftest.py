@@ -23,6 +23,7 @@ LONGEST_FIRST = (
     "tests/services/test_end_to_end.py",
     "tests/workers/test_field_gang.py",
     "tests/services/test_cli_reconstruct.py",
+    "tests/services/test_cluster_drivers.py",
     "tests/services/test_driver_restart.py",
     "tests/pipeline/test_sdf_training.py",
     "tests/pipeline/test_poses.py",

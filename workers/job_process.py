@@ -1,13 +1,15 @@
 """One job's driver as a process of its own: what the service's dispatcher launches.
 
-    python -m workers.job_process --store URL --job ID --config FILE.json [--from-stage NAME]
+    python -m workers.job_process --store URL --job ID (--config FILE.json | --config-json JSON)
+                                  [--from-stage NAME]
 
 It runs `run_job` (workers/job_driver.py) and writes one JSON object per line on stdout:
 `{"event": "progress", "stage", "status", "fraction", "message"}` while the job runs and a last
 `{"event": "result", "status", "failed_stage", "error", "error_kind", ...}`. The process is the
 unit of cancellation: the dispatcher ends it with SIGTERM (the driver's Ray tasks go with it,
-and a later run resumes from the stages that finished). Ray: the cluster at `RAY_ADDRESS`, else
-a local one. The exit status is 0 whenever a result line was written, whatever the job's status.
+and a later run resumes from the stages that finished). Ray: the cluster at `RAY_ADDRESS` (a Ray
+job the dispatcher submitted through the Jobs API gets its cluster's), else a local one. The
+exit status is 0 whenever a result line was written, whatever the job's status.
 """
 
 from __future__ import annotations
@@ -30,7 +32,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="run one Kiln job and report as JSON lines")
     parser.add_argument("--store", required=True, help="artifact store URL")
     parser.add_argument("--job", required=True, help="job id")
-    parser.add_argument("--config", type=Path, required=True, help="resolved config (JSON)")
+    config_arg = parser.add_mutually_exclusive_group(required=True)
+    config_arg.add_argument("--config", type=Path, help="resolved config (a JSON file)")
+    config_arg.add_argument("--config-json", help="resolved config (JSON text)")
     parser.add_argument("--from-stage", help="re-run from this stage on (outputs discarded)")
     args = parser.parse_args(argv)
     # SIGTERM -> KeyboardInterrupt, which run_job turns into cancelling its Ray tasks.
@@ -38,7 +42,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from workers.job_driver import discard_from, run_job  # Ray and the stages: loaded here
 
-    config = ReconstructionConfig.model_validate_json(args.config.read_text())
+    text = args.config_json if args.config_json is not None else args.config.read_text()
+    config = ReconstructionConfig.model_validate_json(text)
     if args.from_stage:
         discard_from(args.store, args.job, config, args.from_stage)
     result = run_job(

@@ -143,6 +143,9 @@ ray:
   version: "2.61.0"
   # Shared memory for Ray's object store on every node (an in-memory emptyDir).
   shmSize: 2Gi
+  # RAY_AUTH_TOKEN: Ray authenticates every connection to the cluster (the API's Jobs API
+  # client, the nodes) with it. Empty: one is generated at install and kept across upgrades.
+  authToken: ""
   head:
     # CPUs the head offers to tasks; "0" keeps the stages on the worker groups.
     numCpus: "0"

@@ -141,9 +141,8 @@ def test_the_api_settings_pass_production_validation(services, monkeypatch):
     assert settings.environment == "production"
     assert settings.database_url.startswith("postgresql+psycopg://")
     assert settings.store_url.startswith("s3://")
-    # Ray Client: the API container runs no raylet, and ray.init() with a bare GCS address
-    # needs one (workers/job_driver.py connect_ray).
-    assert settings.ray_address.startswith("ray://")
+    # Cluster mode: the drivers run on the cluster, submitted through its Jobs API.
+    assert settings.ray_jobs_address == "http://ray-head:8265"
     assert settings.viewer_secret
 
 
@@ -182,9 +181,13 @@ def test_the_api_points_at_the_services_of_the_stack(services):
     script = " ".join(services["minio-init"]["entrypoint"])
     assert 'mb --ignore-existing "kiln/$S3_BUCKET"' in script
 
-    ray = urllib.parse.urlsplit(api["KILN_RAY_ADDRESS"])
-    assert ray.hostname == "ray-head"
-    assert f"--ray-client-server-port={ray.port}" in command_words(services["ray-head"])
+    jobs = urllib.parse.urlsplit(api["KILN_RAY_JOBS_ADDRESS"])
+    head = command_words(services["ray-head"])
+    assert jobs.hostname == "ray-head" and f"--dashboard-port={jobs.port}" in head
+    assert "--dashboard-host=0.0.0.0" in head  # the Jobs API answers other containers
+    # One token for the API's Jobs API client and every Ray node.
+    tokens = {service_environment(services[n])["RAY_AUTH_TOKEN"] for n in ("api", *RAY_NODES)}
+    assert len(tokens) == 1 and tokens != {""}
     assert services["api"]["command"] == files.API_COMMAND
 
 

@@ -279,12 +279,14 @@ def test_the_api_runs_kiln_serve_with_production_settings(rendered, monkeypatch)
     assert settings.database_url.startswith("postgresql+psycopg://")
     assert settings.store_url.startswith("s3://")
     assert settings.viewer_secret
-    ray = urllib.parse.urlsplit(settings.ray_address)
+    jobs = urllib.parse.urlsplit(settings.ray_jobs_address)  # cluster mode: the Jobs API
     cluster = one(docs, "RayCluster")["metadata"]["name"]
-    assert ray.scheme == "ray"
-    assert ray.hostname == f"{cluster}-head-svc.{NAMESPACE}.svc"  # KubeRay's head Service
-    head = one(docs, "RayCluster")["spec"]["headGroupSpec"]["template"]["spec"]["containers"][0]
-    assert {"name": "client", "containerPort": ray.port} in head["ports"]
+    assert jobs.scheme == "http"
+    assert jobs.hostname == f"{cluster}-head-svc.{NAMESPACE}.svc"  # KubeRay's head Service
+    head_group = one(docs, "RayCluster")["spec"]["headGroupSpec"]
+    head = head_group["template"]["spec"]["containers"][0]
+    assert {"name": "dashboard", "containerPort": jobs.port} in head["ports"]
+    assert head_group["rayStartParams"]["dashboard-host"] == "0.0.0.0"
 
 
 def test_every_kiln_variable_the_chart_sets_is_one_the_code_reads(rendered):
@@ -299,16 +301,17 @@ def test_every_kiln_variable_the_chart_sets_is_one_the_code_reads(rendered):
         for container in template["spec"]["containers"]:
             seen |= {v["name"] for v in container.get("env", [])}
     kiln = {v for v in seen if v.startswith("KILN_")}
-    assert {"KILN_ENVIRONMENT", "KILN_STORE_URL", "KILN_RAY_ADDRESS"} <= kiln
+    assert {"KILN_ENVIRONMENT", "KILN_STORE_URL", "KILN_RAY_JOBS_ADDRESS"} <= kiln
     assert kiln <= known, f"KILN_ variables nothing reads: {sorted(kiln - known)}"
 
 
 def test_ray_nodes_reach_the_store_as_the_api_does(rendered):
     name, docs = rendered
     s3 = ("KILN_STORE_URL", "KILN_S3_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY")
+    s3 += ("RAY_AUTH_TOKEN",)  # and the cluster's: the API's Jobs API client needs it too
     api = container_environment(api_container(docs), docs, EXTERNAL_SECRETS)
     want = {v: api.get(v) for v in s3}
-    assert want["KILN_STORE_URL"]
+    assert want["KILN_STORE_URL"] and len(want["RAY_AUTH_TOKEN"]) >= 32
     for owner, template in pod_templates(by_kind(docs, "RayCluster")):
         node = container_environment(template["spec"]["containers"][0], docs, EXTERNAL_SECRETS)
         assert {v: node.get(v) for v in s3} == want, owner
@@ -351,6 +354,7 @@ def test_an_external_database_must_be_named():
 def test_generated_secrets_differ_and_given_ones_are_kept():
     secret = one(manifests(), "Secret")["stringData"]
     assert len(secret["KILN_VIEWER_SECRET"]) >= 32
+    assert secret["RAY_AUTH_TOKEN"] != secret["KILN_VIEWER_SECRET"]
     assert secret["MINIO_ROOT_PASSWORD"] != secret["POSTGRES_PASSWORD"]
     given = {"kiln": {"viewerSecret": "v" * 40}, "postgresql": {"auth": {"password": "p@ss/w"}}}
     secret = one(manifests(given), "Secret")["stringData"]

@@ -37,7 +37,7 @@ def job_processes(client, job_id: str) -> dict[int, int]:
     (its local Ray's raylet, GCS and workers), as {pid: start time}: other tests' processes
     (the suite runs in several processes at once) are not among them, and a pid the system
     hands out again later is not mistaken for one of them."""
-    driver = client.app.state.dispatcher.running[job_id].process.pid
+    driver = client.app.state.dispatcher.running[job_id].driver.process.pid
     table = {pid: (ppid, start) for pid, _, ppid, start in _processes()}
     found, frontier = {driver}, [driver]
     while frontier:

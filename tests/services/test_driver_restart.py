@@ -50,7 +50,7 @@ def test_a_killed_driver_is_restarted_and_resumes_from_the_last_complete_stage(t
             client, token, job_id, lambda s: s["stage"] == "field" and s["percent"] >= 30, 240
         )
         assert training["state"] == "running", training
-        driver = client.app.state.dispatcher.running[job_id].process.pid
+        driver = client.app.state.dispatcher.running[job_id].driver.process.pid
         first = job_processes(client, job_id)
         os.kill(driver, signal.SIGKILL)
         final = wait_for(

@@ -424,6 +424,26 @@ def test_requeue_stale_requeues_silent_jobs_and_cancels_those_asked_to_stop(
     assert repo.claim_next("w2").id == silent.id
 
 
+def test_cluster_drivers_are_released_and_adopted_not_requeued(repo, clock, job_in):
+    cluster, local, followed = (job_in("running") for _ in range(3))
+    assert repo.set_driver(cluster.id, "kiln-a-1") and repo.set_driver(followed.id, "kiln-c-1")
+    assert not repo.release(local.id)  # no cluster driver: nothing runs on without its owner
+    assert repo.release(cluster.id) and repo.job(cluster.id).worker_id is None
+    assert [job.id for job in repo.adopt("w2", 60)] == [cluster.id]  # released: at once
+    assert repo.adopt("w3", 60) == []  # taken, and followed's dispatcher is not silent yet
+    clock.advance(120)
+    repo.heartbeat(cluster.id)
+    # Silent: the local driver's job is requeued, the cluster driver's is left for adopt.
+    assert repo.requeue_stale(60, keep_cluster_drivers=True) == [local.id]
+    adopted = repo.adopt("w3", 60)
+    assert [(job.id, job.worker_id, job.driver_id) for job in adopted] == [
+        (followed.id, "w3", "kiln-c-1")
+    ]
+    assert repo.requeue(cluster.id) and repo.job(cluster.id).driver_id is None
+    assert {repo.claim_next("w4").id, repo.claim_next("w5").id} == {local.id, cluster.id}
+    assert repo.job(cluster.id).driver_id is None  # its next run submits a new Ray job
+
+
 def test_requeue_puts_one_running_job_back_in_the_queue(repo, job_in):
     running, other = job_in("running"), job_in("running")
     assert not repo.cancel_requested(running.id)

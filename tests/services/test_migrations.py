@@ -1,16 +1,20 @@
 """The alembic migrations on SQLite and PostgreSQL: they build exactly the models' schema,
 adopt a database made before migrations existed, and go down and up again."""
 
+from datetime import UTC, datetime
+
 import pytest
 from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.config import Config
 from alembic.migration import MigrationContext
-from sqlalchemy import inspect, text
+from sqlalchemy import insert, inspect, text
 
 from services.job_database import MIGRATIONS, JobRepository, create_schema, make_engine
-from services.job_models import ApiKey, Base, Job, JobFile
+from services.job_models import ApiKey, Base, Job
 from tests.services.test_job_database import postgres_url  # noqa: F401  (a fixture)
+
+HEAD = "0003"
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
@@ -40,7 +44,7 @@ def revision(engine) -> str:
 
 def test_the_migrations_build_the_models_schema(engine):
     create_schema(engine)
-    assert revision(engine) == "0002"
+    assert revision(engine) == HEAD
     assert drift(engine) == []
     create_schema(engine)  # again: nothing to do
     repository = JobRepository(engine)
@@ -51,14 +55,34 @@ def test_the_migrations_build_the_models_schema(engine):
 
 
 def test_a_database_from_before_migrations_is_adopted_and_upgraded(engine):
-    old = [ApiKey.__table__, Job.__table__, JobFile.__table__]  # what create_all used to make
-    Base.metadata.create_all(engine, tables=old)
-    repository = JobRepository(engine)
-    key, _ = repository.create_key("k")
-    job = repository.create_job(key.id, "bakedsdf", "tiny")
+    # What create_all used to make: migration 0001's tables (its jobs table has no later
+    # column), without alembic's record of them.
+    config = Config()
+    config.set_main_option("script_location", str(MIGRATIONS))
+    with engine.begin() as connection:
+        config.attributes["connection"] = connection
+        command.upgrade(config, "0001")
+        connection.execute(text("DROP TABLE alembic_version"))
+    assert "driver_id" not in {c["name"] for c in inspect(engine).get_columns("jobs")}
+    # A key and a job in it, written as that schema's columns (today's model has more).
+    now = datetime.now(UTC)
+    with engine.begin() as connection:
+        connection.execute(
+            insert(ApiKey.__table__).values(
+                id="k1", name="k", token_hash="0" * 64, prefix="kiln_abc", admin=False,
+                created_at=now,
+            )
+        )  # fmt: skip
+        connection.execute(
+            insert(Job.__table__).values(
+                id="j1", key_id="k1", method="bakedsdf", preset="tiny", overrides=[],
+                state="uploading", created_at=now, updated_at=now,
+            )
+        )  # fmt: skip
     create_schema(engine)
-    assert revision(engine) == "0002" and drift(engine) == []
-    assert repository.job(job.id).state == "uploading"
+    assert revision(engine) == HEAD and drift(engine) == []
+    job = JobRepository(engine).job("j1")
+    assert (job.state, job.driver_id) == ("uploading", None)
     assert "upload_sessions" in inspect(engine).get_table_names()
 
 
@@ -75,4 +99,4 @@ def test_the_migrations_go_down_and_up_again(engine):
         command.downgrade(config, "base")
     assert set(inspect(engine).get_table_names()) <= {"alembic_version"}
     create_schema(engine)
-    assert revision(engine) == "0002" and drift(engine) == []
+    assert revision(engine) == HEAD and drift(engine) == []

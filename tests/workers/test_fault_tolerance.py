@@ -28,26 +28,27 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def start_cluster(port: int, head_options: tuple[str, ...] = ()) -> dict[str, str]:
+    """`ray start` a head on `port` and a second node, both with one CPU on 127.0.0.1; the
+    environment they ran in. Ray (2.61 on) requires token authentication by default: every
+    process on this machine, the test's own clients too, uses the token in ~/.ray/auth_token,
+    made here if no `ray.init()` has made it yet."""
+    common = ["--num-cpus=1", "--disable-usage-stats", "--node-ip-address=127.0.0.1"]
+    # The drivers and workers the cluster starts run this test's Python (its venv).
+    path = f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
+    env = {**os.environ, "RAY_ADDRESS": "", "PATH": path}
+    run = {"check": True, "capture_output": True, "env": env, "timeout": 120}
+    subprocess.run([RAY, "get-auth-token", "--generate"], **run)
+    subprocess.run([RAY, "start", "--head", f"--port={port}", *head_options, *common], **run)
+    subprocess.run([RAY, "start", f"--address=127.0.0.1:{port}", *common], **run)
+    return env
+
+
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     port = free_port()
-    common = ["--num-cpus=1", "--disable-usage-stats", "--node-ip-address=127.0.0.1"]
-    env = {**os.environ, "RAY_ADDRESS": ""}
-    subprocess.run(
-        [RAY, "start", "--head", f"--port={port}", "--include-dashboard=false", *common],
-        check=True,
-        capture_output=True,
-        env=env,
-        timeout=120,
-    )
     try:
-        subprocess.run(
-            [RAY, "start", f"--address=127.0.0.1:{port}", *common],
-            check=True,
-            capture_output=True,
-            env=env,
-            timeout=120,
-        )
+        start_cluster(port, ("--include-dashboard=false",))
         ray.init(address=f"127.0.0.1:{port}", log_to_driver=False)
         yield tmp_path_factory.mktemp("faults")
         ray.shutdown()

@@ -50,8 +50,18 @@ app.kubernetes.io/component: {{ index . 1 }}
 {{- printf "%s-ray" (include "kiln.fullname" .) | trunc 50 | trimSuffix "-" }}
 {{- end }}
 
-{{- define "kiln.rayAddress" -}}
-{{- printf "ray://%s-head-svc.%s.svc:10001" (include "kiln.rayClusterName" .) .Release.Namespace }}
+{{/* The head's Ray Jobs API (the dashboard's port): the dispatcher submits drivers there. */}}
+{{- define "kiln.rayJobsAddress" -}}
+{{- printf "http://%s-head-svc.%s.svc:8265" (include "kiln.rayClusterName" .) .Release.Namespace }}
+{{- end }}
+
+{{/* Ray's token, from the chart's Secret: the API and every Ray node hold the same one. */}}
+{{- define "kiln.rayTokenEnv" -}}
+- name: RAY_AUTH_TOKEN
+  valueFrom:
+    secretKeyRef:
+      name: {{ include "kiln.fullname" . }}
+      key: RAY_AUTH_TOKEN
 {{- end }}
 
 {{- define "kiln.postgresqlName" -}}

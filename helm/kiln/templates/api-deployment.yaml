@@ -65,6 +65,7 @@ spec:
                 secretKeyRef:
                   name: {{ include "kiln.fullname" . }}
                   key: KILN_VIEWER_SECRET
+            {{- include "kiln.rayTokenEnv" . | nindent 12 }}
             {{- with include "kiln.s3Env" . }}
             {{- . | nindent 12 }}
             {{- end }}

@@ -8,7 +8,7 @@ metadata:
 data:
   KILN_ENVIRONMENT: {{ .Values.kiln.environment | quote }}
   KILN_STORE_URL: {{ include "kiln.storeUrl" . | quote }}
-  KILN_RAY_ADDRESS: {{ include "kiln.rayAddress" . | quote }}
+  KILN_RAY_JOBS_ADDRESS: {{ include "kiln.rayJobsAddress" . | quote }}
   KILN_DATA_DIR: /var/lib/kiln
   KILN_MAX_CONCURRENT_JOBS: {{ .Values.kiln.maxConcurrentJobs | quote }}
   {{- with .Values.kiln.maxFileBytes }}

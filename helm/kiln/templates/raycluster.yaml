@@ -1,12 +1,16 @@
 {{- /*
 The Ray cluster the stages run on (KubeRay, ray.io/v1). Every node runs Kiln's worker image,
 since the stage tasks import pipeline/ and workers/. KubeRay writes each container's
-`ray start` command from rayStartParams and names the head's Service <name>-head-svc, which the
-API reaches through Ray Client on port 10001 (KILN_RAY_ADDRESS).
+`ray start` command from rayStartParams and names the head's Service <name>-head-svc, whose Jobs
+API (port 8265, KILN_RAY_JOBS_ADDRESS) runs each job's driver on the cluster.
 */ -}}
 {{- define "kiln.rayNodeEnv" -}}
 - name: RAY_USAGE_STATS_ENABLED
   value: "0"
+{{ include "kiln.rayTokenEnv" . }}
+# The PodMonitor scrapes the nodes' metrics without the token.
+- name: RAY_AUTH_SKIP_METRICS
+  value: "1"
 {{- with include "kiln.s3Env" . }}
 {{ . }}
 {{- end }}

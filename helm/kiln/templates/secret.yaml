@@ -1,13 +1,14 @@
 {{- /*
 One Secret for what the chart generates or is given inline: the database URL, the viewer
-secret, the S3 keys and the bundled servers' passwords. Generated values are read back from the
-installed Secret (lookup), so upgrades keep them.
+secret, Ray's token, the S3 keys and the bundled servers' passwords. Generated values are read
+back from the installed Secret (lookup), so upgrades keep them.
 */ -}}
 {{- $name := include "kiln.fullname" . }}
 {{- $old := dict }}
 {{- with lookup "v1" "Secret" .Release.Namespace $name }}
 {{- $old = .data | default dict }}
 {{- end }}
+{{- $rayToken := .Values.ray.authToken | default (get $old "RAY_AUTH_TOKEN" | b64dec) | default (randAlphaNum 48) }}
 {{- $viewer := .Values.kiln.viewerSecret | default (get $old "KILN_VIEWER_SECRET" | b64dec) | default (randAlphaNum 48) }}
 apiVersion: v1
 kind: Secret
@@ -18,6 +19,7 @@ metadata:
 type: Opaque
 stringData:
   KILN_VIEWER_SECRET: {{ $viewer | quote }}
+  RAY_AUTH_TOKEN: {{ $rayToken | quote }}
   {{- if .Values.postgresql.enabled }}
   {{- $pg := .Values.postgresql.auth }}
   {{- $password := $pg.password | default (get $old "POSTGRES_PASSWORD" | b64dec) | default (randAlphaNum 32) }}

@@ -1,0 +1,102 @@
+"""Cluster mode on a real two-node Ray cluster (a head serving the Ray Jobs API and a second
+node, both on 127.0.0.1), through the real API and dispatcher: a job's driver is a Ray job on
+the cluster, so stopping the API does not stop it; the next API process follows it again; and
+when the driver is killed the job is resubmitted and resumes from its last complete stage."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+from ray.job_submission import JobSubmissionClient
+from ray.util.state import list_nodes
+
+from services.api.app import create_app
+from services.job_database import JobRepository, make_engine
+from tests.services.test_api import auth, keys, make_settings, new_job, put_files
+from tests.services.test_driver_restart import wait_for
+from tests.workers.test_fault_tolerance import free_port, start_cluster, stop_cluster
+from tests.workers.test_job_driver import SETTINGS, write_sphere_dataset
+
+FIELD_STEPS = 300
+
+
+@pytest.fixture(scope="module")
+def jobs_address():
+    port, dashboard = free_port(), free_port()
+    head = (
+        "--include-dashboard=true", "--dashboard-host=127.0.0.1",
+        f"--dashboard-port={dashboard}", f"--dashboard-agent-listen-port={free_port()}",
+    )  # fmt: skip
+    try:
+        start_cluster(port, head)
+        yield f"http://127.0.0.1:{dashboard}"
+    finally:
+        stop_cluster(port)
+
+
+def upload(client, token, overrides, folder: Path) -> str:
+    transforms = json.loads((folder / "transforms.json").read_text())
+    for frame in transforms["frames"]:  # uploads keep file names only
+        frame["file_path"] = frame["file_path"].rsplit("/", 1)[-1]
+    files = {"transforms.json": json.dumps(transforms).encode()}
+    files |= {p.name: p.read_bytes() for p in sorted((folder / "images").iterdir())}
+    job_id = new_job(client, token, overrides=overrides)["id"]
+    assert put_files(client, token, job_id, files).status_code == 200
+    assert client.post(f"/v1/jobs/{job_id}/commit", headers=auth(token)).status_code == 200
+    return job_id
+
+
+def test_a_cluster_driver_outlives_the_api_and_a_killed_one_resumes(tmp_path, jobs_address):
+    jobs = JobSubmissionClient(jobs_address)
+    assert [node.state for node in list_nodes(address=jobs_address)] == ["ALIVE", "ALIVE"]
+    folder = write_sphere_dataset(tmp_path / "sphere")
+    settings = make_settings(
+        tmp_path, ray_jobs_address=jobs_address, ray_jobs_python=sys.executable
+    )
+    token, _, _ = keys(settings)
+    engine = make_engine(settings.database)
+    repository = JobRepository(engine)
+    overrides = [*SETTINGS, f"field.steps={FIELD_STEPS}"]
+
+    # The first API process submits the job's driver to the cluster, and stops mid-field.
+    with TestClient(create_app(settings)) as client:
+        job_id = upload(client, token, overrides, folder)
+        wait_for(client, token, job_id, lambda s: s["stage"] == "field", 240)
+        first = repository.job(job_id).driver_id
+    assert first == f"kiln-{job_id}-1"
+    released = repository.job(job_id)
+    assert (released.state, released.worker_id) == ("running", None), released
+    assert str(jobs.get_job_status(first)) in ("RUNNING", "JobStatus.RUNNING")
+
+    # The next one follows the same Ray job (no second driver), then the driver is killed.
+    with TestClient(create_app(settings)) as client:
+        # (It replays the driver's log from the start: the field's own percent is awaited.)
+        wait_for(client, token, job_id, lambda s: s["stage"] == "field" and s["percent"] >= 30, 240)
+        assert repository.job(job_id).attempts == 1
+        assert client.app.state.dispatcher.running[job_id].driver.id == first
+        os.kill(int(jobs.get_job_info(first).driver_info.pid), signal.SIGKILL)
+        final = wait_for(
+            client, token, job_id, lambda s: s["state"] not in ("queued", "running"), 400
+        )
+        assert final["state"] == "succeeded", final
+        timings = client.get(f"/v1/jobs/{job_id}/timings", headers=auth(token)).json()
+        manifest = client.get(
+            f"/v1/jobs/{job_id}/artifacts/field/done.json", headers=auth(token)
+        ).json()
+    job = repository.job(job_id)
+    engine.dispose()
+    assert job.attempts == 2 and job.driver_id == f"kiln-{job_id}-2"
+    first_info = jobs.get_job_info(first)
+    assert str(first_info.status).endswith("FAILED") and first_info.driver_exit_code == -9
+    assert str(jobs.get_job_status(job.driver_id)).endswith("SUCCEEDED")
+    statuses = {row["stage"]: row["status"] for row in timings["stages"]}
+    assert statuses["ingest"] == statuses["poses"] == "cached"
+    assert {statuses[s] for s in ("field", "grid", "mesh", "export", "evaluate")} == {"ran"}
+    resumed = manifest["figures"]["resumed_from"]  # a checkpoint of the killed driver's
+    assert 0 < resumed < FIELD_STEPS and resumed % 50 == 0, resumed
