@@ -6,6 +6,7 @@ dataset is a broken set-up, not a reason to skip.
 """
 
 import os
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import NoReturn
@@ -31,6 +32,20 @@ LONGEST_FIRST = (
     "tests/services/test_cancel.py",
     "tests/pipeline/test_data_parallel.py",
 )
+
+
+def pytest_configure(config) -> None:
+    """One persistent JAX compilation cache for every process of the run and the next: the
+    test processes, their local Rays' workers, the drivers the dispatcher starts and the test
+    clusters' nodes all inherit it. Whole jobs at the same settings recur in many modules, and
+    on 2 cores compiling is much of their time. Bounded (least recently used entries go
+    first), which also makes JAX lock the cache against concurrent writers."""
+    if "PYTEST_XDIST_WORKER" in os.environ or "JAX_COMPILATION_CACHE_DIR" in os.environ:
+        return  # a worker inherits the controller's; a developer's own cache is kept
+    cache = Path(tempfile.gettempdir()) / f"kiln-tests-jax-cache-{os.getuid()}"
+    cache.mkdir(exist_ok=True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = str(cache)
+    os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(2 * 1024**3)
 
 
 def pytest_collection_modifyitems(config, items) -> None:

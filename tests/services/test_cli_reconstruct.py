@@ -21,8 +21,8 @@ FAST = ["--preset", "tiny", *(arg for setting in SETTINGS for arg in ("--set", s
 
 
 @pytest.fixture(scope="module", autouse=True)
-def local_ray(tmp_path_factory):
-    start_local_ray(tmp_path_factory)
+def local_ray():
+    start_local_ray()
     yield
     ray.shutdown()
 

@@ -1,7 +1,9 @@
 """Cluster mode on a real two-node Ray cluster (a head serving the Ray Jobs API and a second
 node, both on 127.0.0.1), through the real API and dispatcher: a job's driver is a Ray job on
 the cluster, so stopping the API does not stop it; the next API process follows it again; and
-when the driver is killed the job is resubmitted and resumes from its last complete stage."""
+when the driver is killed the job is resubmitted and resumes from its last complete stage (the
+field from its last checkpoint); a job cancelled during field training stops all of its Ray work
+on the cluster within 10 s."""
 
 from __future__ import annotations
 
@@ -9,12 +11,13 @@ import json
 import os
 import signal
 import sys
+import time
 from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
 from ray.job_submission import JobSubmissionClient
-from ray.util.state import list_nodes
+from ray.util.state import list_nodes, list_tasks
 
 from services.api.app import create_app
 from services.job_database import JobRepository, make_engine
@@ -24,6 +27,7 @@ from tests.workers.test_fault_tolerance import free_port, start_cluster, stop_cl
 from tests.workers.test_job_driver import SETTINGS, write_sphere_dataset
 
 FIELD_STEPS = 300
+CANCEL_WITHIN_S = 10.0
 
 
 @pytest.fixture(scope="module")
@@ -100,3 +104,46 @@ def test_a_cluster_driver_outlives_the_api_and_a_killed_one_resumes(tmp_path, jo
     assert {statuses[s] for s in ("field", "grid", "mesh", "export", "evaluate")} == {"ran"}
     resumed = manifest["figures"]["resumed_from"]  # a checkpoint of the killed driver's
     assert 0 < resumed < FIELD_STEPS and resumed % 50 == 0, resumed
+
+
+def live_tasks(address: str, ray_job_id: str) -> dict[str, int]:
+    """The Ray job's tasks that have not ended, {name: worker pid}: as the cluster's state API
+    reports them, or whose worker process (both nodes are on this machine) is still alive."""
+    tasks = list_tasks(address=address, filters=[("job_id", "=", ray_job_id)], detail=True)
+    return {
+        f"{task.name} ({task.state})": task.worker_pid
+        for task in tasks
+        if task.state not in ("FINISHED", "FAILED")
+        or (task.worker_pid and Path(f"/proc/{task.worker_pid}").exists())
+    }
+
+
+def test_cancel_on_the_cluster_stops_all_of_the_jobs_ray_work(tmp_path, jobs_address):
+    jobs = JobSubmissionClient(jobs_address)
+    folder = write_sphere_dataset(tmp_path / "sphere")
+    settings = make_settings(
+        tmp_path, ray_jobs_address=jobs_address, ray_jobs_python=sys.executable
+    )
+    token, _, _ = keys(settings)
+    engine = make_engine(settings.database)
+    with TestClient(create_app(settings)) as client:
+        job_id = upload(client, token, [*SETTINGS, "field.steps=100000"], folder)
+        wait_for(client, token, job_id, lambda s: s["stage"] == "field" and s["percent"] > 0, 240)
+        driver_id = JobRepository(engine).job(job_id).driver_id
+        ray_job_id = jobs.get_job_info(driver_id).job_id
+        training = live_tasks(jobs_address, ray_job_id)
+        assert f"{job_id}:field (RUNNING)" in training, training  # the stage task
+        asked = time.monotonic()
+        cancel = client.post(f"/v1/jobs/{job_id}/cancel", headers=auth(token))
+        assert cancel.status_code == 200, cancel.text
+        while (left := live_tasks(jobs_address, ray_job_id)) and (
+            time.monotonic() - asked < CANCEL_WITHIN_S
+        ):
+            time.sleep(0.5)
+        gone_after = time.monotonic() - asked
+        final = wait_for(client, token, job_id, lambda s: s["state"] != "running", 15)
+    engine.dispose()
+    assert not left, left
+    assert final["state"] == "cancelled", final
+    assert str(jobs.get_job_status(driver_id)).endswith("STOPPED")
+    print(f"the job's {len(training)} Ray tasks ended {gone_after:.1f} s after the cancel")

@@ -1,6 +1,7 @@
 """A job's driver killed mid-job, through the real API, dispatcher and driver process: the
 dispatcher notices, ends what the dead driver left (its local Ray), requeues the job, and a new
-driver resumes from the last complete stage (the field from its last checkpoint) to success."""
+driver resumes from the last complete stage to success. (A driver killed during the field, which
+resumes from its last checkpoint, is tests/services/test_cluster_drivers.py's case.)"""
 
 from __future__ import annotations
 
@@ -16,8 +17,6 @@ from services.job_database import JobRepository, make_engine
 from tests.services.test_api import auth, keys, make_settings, new_job, put_files
 from tests.services.test_cancel import alive, job_processes
 from tests.workers.test_job_driver import SETTINGS, write_sphere_dataset
-
-FIELD_STEPS = 300
 
 
 def wait_for(client, token, job_id, done, timeout_s: float) -> dict:
@@ -41,15 +40,12 @@ def test_a_killed_driver_is_restarted_and_resumes_from_the_last_complete_stage(t
     settings = make_settings(tmp_path)
     token, _, _ = keys(settings)
     with TestClient(create_app(settings)) as client:
-        overrides = [*SETTINGS, f"field.steps={FIELD_STEPS}"]
-        job_id = new_job(client, token, overrides=overrides)["id"]
+        job_id = new_job(client, token, overrides=SETTINGS)["id"]
         assert put_files(client, token, job_id, files).status_code == 200
         assert client.post(f"/v1/jobs/{job_id}/commit", headers=auth(token)).status_code == 200
-        # Past the field's step-100 report (its step-50 checkpoint is written by then).
-        training = wait_for(
-            client, token, job_id, lambda s: s["stage"] == "field" and s["percent"] >= 30, 240
-        )
-        assert training["state"] == "running", training
+        # Killed once the field is complete, while the grid is evaluated.
+        grid = wait_for(client, token, job_id, lambda s: s["stage"] == "grid", 300)
+        assert grid["state"] == "running", grid
         driver = client.app.state.dispatcher.running[job_id].driver.process.pid
         first = job_processes(client, job_id)
         os.kill(driver, signal.SIGKILL)
@@ -58,14 +54,9 @@ def test_a_killed_driver_is_restarted_and_resumes_from_the_last_complete_stage(t
         )
         assert final["state"] == "succeeded", final
         timings = client.get(f"/v1/jobs/{job_id}/timings", headers=auth(token)).json()
-        manifest = client.get(
-            f"/v1/jobs/{job_id}/artifacts/field/done.json", headers=auth(token)
-        ).json()
     statuses = {row["stage"]: row["status"] for row in timings["stages"]}
-    assert statuses["ingest"] == statuses["poses"] == "cached"
-    assert {statuses[s] for s in ("field", "grid", "mesh", "export", "evaluate")} == {"ran"}
-    resumed = manifest["figures"]["resumed_from"]  # a checkpoint of the first driver's
-    assert 0 < resumed < FIELD_STEPS and resumed % 50 == 0, resumed
+    assert statuses["ingest"] == statuses["poses"] == statuses["field"] == "cached"
+    assert {statuses[s] for s in ("grid", "mesh", "export", "evaluate")} == {"ran"}
     # Nothing the first driver started outlived it (its raylet, GCS and workers).
     assert not alive(first), alive(first)
     engine = make_engine(settings.database)

@@ -26,8 +26,8 @@ JOB = "sphere"
 
 
 @pytest.fixture(scope="module", autouse=True)
-def local_ray(tmp_path_factory):
-    start_local_ray(tmp_path_factory)
+def local_ray():
+    start_local_ray()
     yield
     ray.shutdown()
 

@@ -20,8 +20,8 @@ TO_FIELD = METHODS["bakedsdf"][:3]  # ingest, poses, field
 
 
 @pytest.fixture(scope="module", autouse=True)
-def local_ray(tmp_path_factory):
-    start_local_ray(tmp_path_factory)
+def local_ray():
+    start_local_ray()
     yield
     ray.shutdown()
 
@@ -30,13 +30,14 @@ def test_two_field_processes_train_one_identical_field(tmp_path):
     dataset = write_sphere_dataset(tmp_path / "sphere")
     store = DirectoryStore(tmp_path / "store")
     upload_source(store, "gang", dataset)
-    config = resolve("tiny", assignments=[*SETTINGS, "field.processes=2"])
+    # 100 steps: each one a gloo all-reduce between the two processes.
+    config = resolve("tiny", assignments=[*SETTINGS, "field.processes=2", "field.steps=100"])
     result = run_job(store.url, "gang", config, stages=TO_FIELD)
     assert result.status == "succeeded", result.error
     figures = result.figures["field"]
     assert figures["processes"] == 2 and figures["devices"] == 2
     assert figures["replicas_identical"] is True
-    assert [h for h in figures["curve"]["step"]] == [50, 100, 150]  # rank 0's reports
+    assert [h for h in figures["curve"]["step"]] == [50, 100]  # rank 0's reports
     data = load_dataset(dataset, config.data)
     grey = np.mean([psnr(np.full_like(data.images[i], 0.5), data.images[i]) for i in data.test])
     assert figures["heldout_psnr"] > grey + 6.0, (figures["heldout_psnr"], grey)

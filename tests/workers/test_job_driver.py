@@ -79,20 +79,16 @@ SETTINGS = [
 
 
 @pytest.fixture(scope="module", autouse=True)
-def local_ray(tmp_path_factory):
-    start_local_ray(tmp_path_factory)
+def local_ray():
+    start_local_ray()
     yield
     ray.shutdown()
 
 
-def start_local_ray(tmp_path_factory) -> None:
-    """Ray on 2 CPUs, its workers with a JAX compilation cache shared by the test session (a
-    retried field task, and the CLI test's field, reuse compilations made before)."""
-    cache = tmp_path_factory.getbasetemp() / "jax-cache"
-    cache.mkdir(exist_ok=True)
-    with pytest.MonkeyPatch.context() as env:
-        env.setenv("JAX_COMPILATION_CACHE_DIR", str(cache))
-        ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+def start_local_ray() -> None:
+    """Ray on 2 CPUs. Its workers inherit the run's JAX compilation cache (tests/conftest.py):
+    a retried field task, and other modules' fields at these settings, reuse compilations."""
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
 
 
 def write_sphere_dataset(folder: Path, views: int = 12, size: int = 40) -> Path:
