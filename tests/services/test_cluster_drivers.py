@@ -131,8 +131,11 @@ def test_cancel_on_the_cluster_stops_all_of_the_jobs_ray_work(tmp_path, jobs_add
         wait_for(client, token, job_id, lambda s: s["stage"] == "field" and s["percent"] > 0, 240)
         driver_id = JobRepository(engine).job(job_id).driver_id
         ray_job_id = jobs.get_job_info(driver_id).job_id
-        training = live_tasks(jobs_address, ray_job_id)
-        assert f"{job_id}:field (RUNNING)" in training, training  # the stage task
+        # The state API hears of tasks a moment after they start (their events are batched).
+        deadline = time.monotonic() + 60
+        while f"{job_id}:field (RUNNING)" not in (training := live_tasks(jobs_address, ray_job_id)):
+            assert time.monotonic() < deadline, training
+            time.sleep(0.5)
         asked = time.monotonic()
         cancel = client.post(f"/v1/jobs/{job_id}/cancel", headers=auth(token))
         assert cancel.status_code == 200, cancel.text
