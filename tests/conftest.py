@@ -46,6 +46,9 @@ def pytest_configure(config) -> None:
     cache.mkdir(exist_ok=True)
     os.environ["JAX_COMPILATION_CACHE_DIR"] = str(cache)
     os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(2 * 1024**3)
+    # Every compilation, not only those over 1 s: a job's many small ones add up (~6 s of a
+    # `tiny` sphere job's 34 s).
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
 
 
 def pytest_collection_modifyitems(config, items) -> None:

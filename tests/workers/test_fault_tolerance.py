@@ -83,14 +83,16 @@ def stop_cluster(port: int, timeout_s: float = 30.0) -> None:
         with contextlib.suppress(ProcessLookupError):
             groups.add(os.getpgid(pid))
     groups.discard(os.getpgrp())
-    for sig in (signal.SIGTERM, signal.SIGKILL):
+    # SIGTERM lets Ray's processes end cleanly; those still there after a few seconds (a
+    # dashboard agent can take 15 s) get SIGKILL.
+    for sig, wait_s in ((signal.SIGTERM, 3.0), (signal.SIGKILL, timeout_s)):
         for pid in ours():
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, sig)
         for group in groups:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(group, sig)
-        deadline = time.monotonic() + timeout_s / 2
+        deadline = time.monotonic() + wait_s
         while ours() and time.monotonic() < deadline:
             time.sleep(0.2)
     # `ray start --head` leaves the address of its cluster for any later bare `ray.init()`.
