@@ -25,12 +25,10 @@ from __future__ import annotations
 import logging
 import os
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from pipeline.config import resolve
@@ -48,7 +46,6 @@ CLUSTER_RETRY_S = 10.0
 class _Running:
     job_id: str
     driver: LocalDriver | ClusterDriver
-    config_path: Path | None = None
     cancelled: bool = False
     unreachable_since: float | None = None
 
@@ -100,8 +97,6 @@ class Dispatcher:
                 log.info("job %s: its driver %s runs on, released", run.job_id, run.driver.id)
             else:
                 self.repository.requeue(run.job_id)
-            if run.config_path:
-                run.config_path.unlink(missing_ok=True)
 
     def cancel(self, job_id: str) -> None:
         """End the job's driver if this dispatcher runs it (the caller marked it cancelled)."""
@@ -171,28 +166,24 @@ class Dispatcher:
             return Ended(
                 None,
                 killed="the loss of its cluster",
-                why=f"its cluster did not answer for {silent:.0f} s ({error})",
+                why=f"was lost: its cluster did not answer for {silent:.0f} s ({error})",
             )
         run.unreachable_since = None
         return ended
 
-    def _command(self, job: JobRecord) -> tuple[list[str], Path | None]:
+    def _command(self, job: JobRecord) -> list[str]:
+        """The driver's command line. The config travels inline (a few kB), since a driver on
+        the cluster sees no file of this machine's."""
         config = resolve(job.preset, method=job.method, assignments=list(job.overrides))
-        store = ["--store", self.settings.store, "--job", job.id]
-        restart = ["--from-stage", job.restart_from] if job.restart_from else []
-        if self.cluster_mode:  # the config travels inline: the cluster sees no file of ours
-            argv = [self.settings.ray_jobs_python, "-m", "workers.job_process", *store]
-            return [*argv, "--config-json", config.model_dump_json(), *restart], None
-        handle = tempfile.NamedTemporaryFile("w", suffix=".json", prefix="kiln-job-", delete=False)
-        with handle:
-            handle.write(config.model_dump_json())
-        argv = [sys.executable, "-m", "workers.job_process", *store, "--config", handle.name]
-        return [*argv, *restart], Path(handle.name)
+        python = self.settings.ray_jobs_python if self.cluster_mode else sys.executable
+        argv = [python, "-m", "workers.job_process", "--store", self.settings.store]
+        argv += ["--job", job.id, "--config-json", config.model_dump_json()]
+        return argv + (["--from-stage", job.restart_from] if job.restart_from else [])
 
     def _launch(self, job: JobRecord) -> bool:
         """Start the claimed job's driver; False (and the job requeued) if the cluster did not
         take it."""
-        argv, config_path = self._command(job)
+        argv = self._command(job)
         events = self._events(job.id)
         if self.cluster_mode:
             submission_id = f"kiln-{job.id}-{job.attempts}"
@@ -214,7 +205,7 @@ class Dispatcher:
             stderr_path = self.settings.data_dir / "drivers" / f"{job.id}.stderr"
             driver = LocalDriver(argv, env, stderr_path, events)
         with self._lock:
-            self.running[job.id] = _Running(job.id, driver, config_path)
+            self.running[job.id] = _Running(job.id, driver)
         log.info("job %s: driver started (%s)", job.id, driver.id)
         return True
 
@@ -246,8 +237,6 @@ class Dispatcher:
     def _settle(self, run: _Running, ended: Ended) -> None:
         with self._lock:
             self.running.pop(run.job_id, None)
-        if run.config_path:
-            run.config_path.unlink(missing_ok=True)
         result = ended.result
         if run.cancelled:
             self.repository.finish(run.job_id, "cancelled", error="cancelled on request")
@@ -284,7 +273,7 @@ class Dispatcher:
         if not self.repository.requeue(job_id):
             return False
         log.warning(
-            "job %s: its driver was %s; requeued for run %d of %d, which resumes from the last "
+            "job %s: its driver %s; requeued for run %d of %d, which resumes from the last "
             "complete stage",
             job_id, ended.why, job.attempts + 1, self.settings.driver_runs,
         )  # fmt: skip

@@ -35,7 +35,8 @@ Events = Callable[[dict], None]
 class Ended:
     """How a driver ended. `result` is its last result line (None: it wrote none); `killed`
     names what ended it without one from outside (a signal, its node's loss) and is None when
-    it exited of itself; `why` is a line for the job's error when there is no result."""
+    it exited of itself; `why`, when there is no result, completes "the job's driver ..." in the
+    job's error."""
 
     result: dict | None
     killed: str | None = None
@@ -98,15 +99,14 @@ class LocalDriver:
         if code is None:
             return None
         self._reader.join(timeout=5)
-        if self.result is None:
-            _end_group(self.process.pid)  # its local Ray, if it left one
         if self.result is not None:
             return Ended(self.result)
+        _end_group(self.process.pid)  # its local Ray, if it left one
         why = _last_line(self.stderr_path)
         tail = (f": {why}" if why else "") + f" (its stderr: {self.stderr_path})"
         if code < 0:
             killed = signal_name(-code)
-            return Ended(None, killed=killed, why=f"killed by {killed}{tail}")
+            return Ended(None, killed=killed, why=f"was killed by {killed}{tail}")
         return Ended(None, why=f"exited with status {code}{tail}")
 
     def stop(self) -> None:
@@ -196,11 +196,11 @@ class ClusterDriver:
         where = f" (the Ray job {self.id}; `ray job logs {self.id}` has its output)"
         code = info.driver_exit_code
         if status == "STOPPED":
-            return Ended(None, killed="a stop", why="stopped on the cluster" + where)
+            return Ended(None, killed="a stop", why="was stopped on the cluster" + where)
         if code is None or code < 0:
             # No exit status: its supervisor or node was lost (the head restarted, a node died).
             killed = signal_name(-code) if code is not None else "the loss of its node"
-            return Ended(None, killed=killed, why=f"ended by {killed}: {why}{where}")
+            return Ended(None, killed=killed, why=f"was ended by {killed}: {why}{where}")
         return Ended(None, why=f"exited with status {code}: {why}{where}")
 
     def stop(self) -> None:

@@ -7,7 +7,6 @@ on the cluster within 10 s."""
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import sys
@@ -21,8 +20,8 @@ from ray.util.state import list_nodes, list_tasks
 
 from services.api.app import create_app
 from services.job_database import JobRepository, make_engine
-from tests.services.test_api import auth, keys, make_settings, new_job, put_files
-from tests.services.test_driver_restart import wait_for
+from tests.services.test_api import auth, keys, make_settings
+from tests.services.test_driver_restart import upload, wait_for
 from tests.workers.test_fault_tolerance import free_port, start_cluster, stop_cluster
 from tests.workers.test_job_driver import SETTINGS, write_sphere_dataset
 
@@ -42,18 +41,6 @@ def jobs_address():
         yield f"http://127.0.0.1:{dashboard}"
     finally:
         stop_cluster(port)
-
-
-def upload(client, token, overrides, folder: Path) -> str:
-    transforms = json.loads((folder / "transforms.json").read_text())
-    for frame in transforms["frames"]:  # uploads keep file names only
-        frame["file_path"] = frame["file_path"].rsplit("/", 1)[-1]
-    files = {"transforms.json": json.dumps(transforms).encode()}
-    files |= {p.name: p.read_bytes() for p in sorted((folder / "images").iterdir())}
-    job_id = new_job(client, token, overrides=overrides)["id"]
-    assert put_files(client, token, job_id, files).status_code == 200
-    assert client.post(f"/v1/jobs/{job_id}/commit", headers=auth(token)).status_code == 200
-    return job_id
 
 
 def test_a_cluster_driver_outlives_the_api_and_a_killed_one_resumes(tmp_path, jobs_address):

@@ -9,6 +9,7 @@ import json
 import os
 import signal
 import time
+from pathlib import Path
 
 from fastapi.testclient import TestClient
 
@@ -30,19 +31,25 @@ def wait_for(client, token, job_id, done, timeout_s: float) -> dict:
     raise AssertionError(f"timed out; last status {status}")
 
 
-def test_a_killed_driver_is_restarted_and_resumes_from_the_last_complete_stage(tmp_path):
-    folder = write_sphere_dataset(tmp_path / "sphere")
+def upload(client, token, overrides, folder: Path) -> str:
+    """The NeRF dataset in `folder` as a committed job; its id."""
     transforms = json.loads((folder / "transforms.json").read_text())
     for frame in transforms["frames"]:  # uploads keep file names only
         frame["file_path"] = frame["file_path"].rsplit("/", 1)[-1]
     files = {"transforms.json": json.dumps(transforms).encode()}
     files |= {p.name: p.read_bytes() for p in sorted((folder / "images").iterdir())}
+    job_id = new_job(client, token, overrides=overrides)["id"]
+    assert put_files(client, token, job_id, files).status_code == 200
+    assert client.post(f"/v1/jobs/{job_id}/commit", headers=auth(token)).status_code == 200
+    return job_id
+
+
+def test_a_killed_driver_is_restarted_and_resumes_from_the_last_complete_stage(tmp_path):
+    folder = write_sphere_dataset(tmp_path / "sphere")
     settings = make_settings(tmp_path)
     token, _, _ = keys(settings)
     with TestClient(create_app(settings)) as client:
-        job_id = new_job(client, token, overrides=SETTINGS)["id"]
-        assert put_files(client, token, job_id, files).status_code == 200
-        assert client.post(f"/v1/jobs/{job_id}/commit", headers=auth(token)).status_code == 200
+        job_id = upload(client, token, SETTINGS, folder)
         # Killed once the field is complete, while the grid is evaluated.
         grid = wait_for(client, token, job_id, lambda s: s["stage"] == "grid", 300)
         assert grid["state"] == "running", grid
