@@ -14,6 +14,8 @@ the same seed.
 
 from __future__ import annotations
 
+import itertools
+
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -30,6 +32,34 @@ def init_process(coordinator: str, num_processes: int, process_id: int) -> None:
     jax.distributed.initialize(
         coordinator_address=coordinator, num_processes=num_processes, process_id=process_id
     )
+
+
+def barrier(name: str, timeout_s: float = 600.0) -> None:
+    """Wait until every process of the group has reached `name` (a no-op in one process).
+
+    This goes through the coordination service, not a collective: gloo builds its communicator
+    at the first collective and waits only 30 s there for the other ranks.
+    """
+    from jax._src import distributed  # the client JAX's own checkpointing barriers use
+
+    client = distributed.global_state.client
+    if client is not None and jax.process_count() > 1:
+        client.wait_at_barrier(f"{name}-{next(_BARRIERS)}", timeout_in_ms=int(timeout_s * 1000))
+
+
+_BARRIERS = itertools.count()  # every process passes the same barriers in the same order
+
+
+def compile_together(jitted, *args):
+    """`jitted` compiled ahead for `args`, returned once every process has compiled it.
+
+    Gloo builds its communicator at the first collective and fails the step if the other ranks
+    are not there within 30 s; on a busy machine one process can finish compiling a training
+    step that much later than another. So each compiles first, then they meet at a barrier.
+    """
+    compiled = jitted.lower(*args).compile()
+    barrier("kiln-compiled")
+    return compiled
 
 
 def data_mesh(devices=None) -> Mesh:

@@ -42,8 +42,12 @@ def train_on_batches(config, batches: list, seed: int = 0, mesh=None, step_secon
     state = data_parallel.replicate(state, mesh)
     step_fn = make_train_step(specs, config, optimizer, mesh)
     root = jax.random.PRNGKey(seed + 1)
+    first_start = time.perf_counter()  # the first step's time includes compiling it
+    if batches and jax.process_count() > 1:  # the processes meet before the first all-reduce
+        first = data_parallel.global_batch(batches[0], mesh)
+        step_fn = data_parallel.compile_together(step_fn, state, first, root)
     for index, batch in enumerate(batches):
-        start = time.perf_counter()
+        start = first_start if index == 0 else time.perf_counter()
         state, metrics = step_fn(
             state, data_parallel.global_batch(batch, mesh), jax.random.fold_in(root, index)
         )
@@ -126,11 +130,15 @@ def launch_local(
             )
         )
     reports = []
-    for proc in procs:
-        out, err = proc.communicate(timeout=timeout_s)
-        if proc.returncode != 0:
-            raise RuntimeError(f"training process failed: {err[-3000:]}")
-        reports.append(json.loads(out.strip().splitlines()[-1]))
+    try:
+        for proc in procs:
+            out, err = proc.communicate(timeout=timeout_s)
+            if proc.returncode != 0:
+                raise RuntimeError(f"training process failed: {err[-3000:]}")
+            reports.append(json.loads(out.strip().splitlines()[-1]))
+    finally:  # one failed or timed out: the others would wait for it forever
+        for proc in procs:
+            proc.kill()
     return reports
 
 

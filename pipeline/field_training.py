@@ -179,6 +179,8 @@ def train_field(
     state = _place_state(state, mesh)
     step_fn = make_train_step(model, config, optimizer, mesh)
     sample = _batch_sampler(pixels, config.batch_rays, model.subrays, mesh)
+    if jax.process_count() > 1:  # the processes meet before the first all-reduce
+        step_fn = data_parallel.compile_together(step_fn, state, sample(root), root)
     result = TrainResult(state["params"], model.specs, resumed_from=resumed)
     start = window_start = time.perf_counter()
     window_first = resumed  # the step the current reporting window started from

@@ -5,6 +5,12 @@ tolerance, one process trained on the whole batches. The processes are plain sub
 127.0.0.1 (`launch_local`).
 """
 
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
 import jax
 import numpy as np
 import pytest
@@ -78,3 +84,63 @@ def test_two_gloo_processes_match_one(tmp_path, reference):
 def test_two_local_devices_match_one(tmp_path, reference):
     (output,) = run_processes(tmp_path, 1, devices=2)
     assert_same_params(from_bytes(reference, output)[1], reference)
+
+
+LATE_PROCESS = """
+import sys, time
+import jax
+import pipeline.distributed_training as training
+
+train = training.train_on_batches
+
+
+def late(*args, **kwargs):  # reaches the first step long after rank 0 (still compiling)
+    jax.devices()  # the backends start together: each waits for the others' topology
+    time.sleep(GLOO_WAIT_S + 5)
+    return train(*args, **kwargs)
+
+
+training.train_on_batches = late
+training.main(sys.argv[1:])
+"""
+GLOO_WAIT_S = 30  # how long gloo's rendezvous at the first collective waits for the others
+
+
+@pytest.mark.slow
+def test_a_process_that_reaches_the_first_step_late_still_trains(tmp_path, reference):
+    """One process still compiling (a busy machine) while the other is ready must not fail
+    the first all-reduce: the processes meet at a barrier after compiling."""
+    config_path = tmp_path / "config.json"
+    config_path.write_text(small_config().model_dump_json())
+    origins, dirs, rgb = fixed_batches()
+    np.savez(tmp_path / "batches.npz", origins=origins, dirs=dirs, rgb=rgb)
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    script = tmp_path / "late.py"
+    script.write_text(LATE_PROCESS.replace("GLOO_WAIT_S", str(GLOO_WAIT_S)))
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    procs = []
+    for rank, program in enumerate((["-m", "pipeline.distributed_training"], [str(script)])):
+        args = ["--num-processes", "2", "--process-id", str(rank)]
+        args += ["--coordinator", f"127.0.0.1:{port}", "--config", str(config_path)]
+        args += ["--batches", str(tmp_path / "batches.npz"), "--out", str(tmp_path / f"{rank}")]
+        procs.append(
+            subprocess.Popen(
+                [sys.executable, *program, *args],
+                env=env,
+                text=True,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+            )
+        )
+    try:
+        for proc in procs:
+            _, err = proc.communicate(timeout=180)
+            assert proc.returncode == 0, err[-3000:]
+    finally:
+        for proc in procs:
+            proc.kill()
+    params = [from_bytes(reference, (tmp_path / f"{rank}").read_bytes())[1] for rank in (0, 1)]
+    assert_same_params(params[0], params[1], atol=0.0)
+    assert_same_params(params[0], reference)
