@@ -80,12 +80,16 @@ def connect_ray() -> bool:
     """Connect to Ray unless already connected; True if this call connected (see module doc)."""
     if ray.is_initialized():
         return False
+    # Every worker of the job, on any node, turns on that node's compilation cache.
+    runtime_env = {"worker_process_setup_hook": "workers.compile_cache.enable"}
     if os.environ.get("RAY_ADDRESS"):
-        ray.init(log_to_driver=False)
+        ray.init(log_to_driver=False, runtime_env=runtime_env)
     else:
         # "local": a Ray of its own, never a cluster some `ray start` left on this machine
         # (which a bare ray.init() would join; set RAY_ADDRESS=auto for that).
-        ray.init(address="local", include_dashboard=False, log_to_driver=False)
+        ray.init(
+            address="local", include_dashboard=False, log_to_driver=False, runtime_env=runtime_env
+        )
     return True
 
 

@@ -24,6 +24,7 @@ from services.cli import (
     view,
 )
 from services.cli.console import error
+from workers import compile_cache
 
 COMMANDS = (sample, poses, reconstruct, demo, view, config_cmd, bench, serve, keys, client)
 
@@ -58,6 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    if args.command != "bench":  # benchmarks count compiling as part of what they measure
+        compile_cache.enable()  # before any command loads JAX; inherited by its processes
     try:
         return args.run(args)
     except KilnError as err:
