@@ -79,6 +79,13 @@ class Dispatcher:
     # --- lifecycle ------------------------------------------------------------------------
 
     def start(self) -> None:
+        if self.cluster_mode and self.settings.store.startswith("file:"):
+            log.warning(
+                "cluster mode with a directory store (%s): every Ray node must see that "
+                "folder at the same path (a shared filesystem); otherwise set KILN_STORE_URL "
+                "to an s3:// store",
+                self.settings.store,
+            )
         self._thread = threading.Thread(target=self._loop, name="kiln-dispatcher", daemon=True)
         self._thread.start()
 

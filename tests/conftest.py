@@ -14,6 +14,8 @@ from typing import NoReturn
 import pytest
 from moto.server import ThreadedMotoServer
 
+from workers import compile_cache
+
 # The longest modules (whole jobs, multi-process training, COLMAP on lego), longest first. They
 # are collected first so that `make test`'s processes (pytest-xdist, a module each at a time)
 # start them early and finish on short modules, instead of one process running a whole-job
@@ -44,11 +46,8 @@ def pytest_configure(config) -> None:
         return  # a worker inherits the controller's; a developer's own cache is kept
     cache = Path(tempfile.gettempdir()) / f"kiln-tests-jax-cache-{os.getuid()}"
     cache.mkdir(exist_ok=True)
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = str(cache)
-    os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(2 * 1024**3)
-    # Every compilation, not only those over 1 s: a job's many small ones add up (~6 s of a
-    # `tiny` sphere job's 34 s).
-    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    # The product's settings (workers/compile_cache.py): bounded, every compilation kept.
+    os.environ.update(compile_cache.variables(str(cache)))
 
 
 def pytest_collection_modifyitems(config, items) -> None:

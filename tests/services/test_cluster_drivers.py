@@ -7,6 +7,7 @@ on the cluster within 10 s."""
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import sys
@@ -19,7 +20,8 @@ from ray.job_submission import JobSubmissionClient
 from ray.util.state import list_nodes, list_tasks
 
 from services.api.app import create_app
-from services.job_database import JobRepository, make_engine
+from services.dispatcher import Dispatcher
+from services.job_database import JobRepository, create_schema, make_engine
 from tests.services.test_api import auth, keys, make_settings
 from tests.services.test_driver_restart import upload, wait_for
 from tests.workers.test_fault_tolerance import free_port, start_cluster, stop_cluster
@@ -137,3 +139,14 @@ def test_cancel_on_the_cluster_stops_all_of_the_jobs_ray_work(tmp_path, jobs_add
     assert final["state"] == "cancelled", final
     assert str(jobs.get_job_status(driver_id)).endswith("STOPPED")
     print(f"the job's {len(training)} Ray tasks ended {gone_after:.1f} s after the cancel")
+
+
+def test_cluster_mode_with_a_directory_store_says_every_node_must_see_it(tmp_path, caplog):
+    settings = make_settings(tmp_path, ray_jobs_address="http://127.0.0.1:9")
+    engine = make_engine(settings.database)
+    create_schema(engine)
+    dispatcher = Dispatcher(JobRepository(engine), settings)
+    with caplog.at_level(logging.WARNING, logger="kiln.dispatcher"):
+        dispatcher.start()
+        dispatcher.stop()
+    assert "shared filesystem" in caplog.text and settings.store in caplog.text
