@@ -75,7 +75,7 @@ def _kiln_case(resolution: int) -> dict:
 
     from workers.block_meshing import mesh_field
 
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     worker_baseline = start_ray_workers(2, "workers.block_meshing")
     grid = BlockGrid(resolution, BLOCK_CELLS)
     driver_baseline = rss_bytes()

@@ -100,7 +100,7 @@ def _mesh_case(resolution: int, path: Path) -> dict:
 
     from workers.block_meshing import mesh_field
 
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     grid = BlockGrid(resolution, 64, -1.3, 1.3)
     vertices, faces, _ = mesh_field(FIELD, grid, lipschitz=2.0)
     ray.shutdown()
@@ -116,7 +116,7 @@ def _kiln_case(path: Path, views: int, workers: int) -> dict:
     with np.load(path) as data:
         vertices, faces = data["vertices"], data["faces"]
     cameras = ring_cameras(views)
-    ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=workers, include_dashboard=False, log_to_driver=False)
     start_ray_workers(workers, "workers.rasterisation")
     start = time.perf_counter()
     counts, _ = rasterise_on_ray(vertices, faces, cameras, reduce=covered, views_per_task=1)

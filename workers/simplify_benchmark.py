@@ -127,7 +127,7 @@ def _mesh_case(resolution: int, path: Path) -> dict:
 
     from workers.block_meshing import mesh_field
 
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     grid = BlockGrid(resolution, 64, -EXTENT, EXTENT)
     vertices, faces, _ = mesh_field(FIELD, grid, lipschitz=2.0)
     ray.shutdown()
@@ -143,7 +143,7 @@ def _kiln_case(source: Path, ratio: float, out: Path) -> dict:
     from workers.sharded_simplification import simplify_on_ray
 
     vertices, faces = _load(source)
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     start_ray_workers(2, "workers.sharded_simplification")
     start = time.perf_counter()
     mesh, figures = simplify_on_ray(vertices, faces, round(len(faces) * ratio))
