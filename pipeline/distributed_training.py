@@ -95,10 +95,13 @@ def launch_local(
     batches_path: Path,
     out_dir: Path | None = None,
     timeout_s: float = 900,
+    programs: dict[int, list[str]] | None = None,
 ) -> list[dict]:
     """Run `processes` training processes on 127.0.0.1, each with `devices` XLA CPU devices
     (GPUs where there are some), and return each one's report. With `out_dir`, process i
-    writes its final params to `out_dir / f"params_{i}.npz"`."""
+    writes its final params to `out_dir / f"params_{i}.npz"`. `programs` maps a rank to
+    another program run with the same arguments (a wrapper around this module's `main`);
+    the others run `-m pipeline.distributed_training`."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -107,10 +110,10 @@ def launch_local(
         env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
     procs = []
     for i in range(processes):
+        program = (programs or {}).get(i, ["-m", "pipeline.distributed_training"])
         command = [
             sys.executable,
-            "-m",
-            "pipeline.distributed_training",
+            *program,
             "--num-processes",
             str(processes),
             "--process-id",

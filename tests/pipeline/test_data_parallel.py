@@ -5,12 +5,6 @@ tolerance, one process trained on the whole batches. The processes are plain sub
 127.0.0.1 (`launch_local`).
 """
 
-import os
-import socket
-import subprocess
-import sys
-from pathlib import Path
-
 import jax
 import numpy as np
 import pytest
@@ -46,12 +40,13 @@ def fixed_batches(steps=3, rays=64):
     return origins, dirs, rgb
 
 
-def run_processes(tmp_path, count, devices=1):
+def run_processes(tmp_path, count, devices=1, programs=None):
     config_path = tmp_path / "config.json"
     config_path.write_text(small_config().model_dump_json())
     origins, dirs, rgb = fixed_batches()
     np.savez(tmp_path / "batches.npz", origins=origins, dirs=dirs, rgb=rgb)
-    reports = launch_local(count, devices, config_path, tmp_path / "batches.npz", tmp_path, 240)
+    batches = tmp_path / "batches.npz"
+    reports = launch_local(count, devices, config_path, batches, tmp_path, 240, programs)
     assert all(report["devices"] == 2 for report in reports)  # two devices in every mesh
     return [(tmp_path / f"params_{i}.npz").read_bytes() for i in range(count)]
 
@@ -110,37 +105,9 @@ GLOO_WAIT_S = 30  # how long gloo's rendezvous at the first collective waits for
 def test_a_process_that_reaches_the_first_step_late_still_trains(tmp_path, reference):
     """One process still compiling (a busy machine) while the other is ready must not fail
     the first all-reduce: the processes meet at a barrier after compiling."""
-    config_path = tmp_path / "config.json"
-    config_path.write_text(small_config().model_dump_json())
-    origins, dirs, rgb = fixed_batches()
-    np.savez(tmp_path / "batches.npz", origins=origins, dirs=dirs, rgb=rgb)
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
     script = tmp_path / "late.py"
     script.write_text(LATE_PROCESS.replace("GLOO_WAIT_S", str(GLOO_WAIT_S)))
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
-    procs = []
-    for rank, program in enumerate((["-m", "pipeline.distributed_training"], [str(script)])):
-        args = ["--num-processes", "2", "--process-id", str(rank)]
-        args += ["--coordinator", f"127.0.0.1:{port}", "--config", str(config_path)]
-        args += ["--batches", str(tmp_path / "batches.npz"), "--out", str(tmp_path / f"{rank}")]
-        procs.append(
-            subprocess.Popen(
-                [sys.executable, *program, *args],
-                env=env,
-                text=True,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.PIPE,
-            )
-        )
-    try:
-        for proc in procs:
-            _, err = proc.communicate(timeout=180)
-            assert proc.returncode == 0, err[-3000:]
-    finally:
-        for proc in procs:
-            proc.kill()
-    params = [from_bytes(reference, (tmp_path / f"{rank}").read_bytes())[1] for rank in (0, 1)]
-    assert_same_params(params[0], params[1], atol=0.0)
-    assert_same_params(params[0], reference)
+    outputs = run_processes(tmp_path, 2, programs={1: [str(script)]})
+    params = [from_bytes(reference, data)[1] for data in outputs]
+    assert_same_params(params[0], params[1], atol=0.0)  # identical replicas
+    assert_same_params(params[0], reference)  # equal to the single-process run
