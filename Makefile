@@ -22,6 +22,10 @@ GLTF_VALIDATOR_STAMP := $(TOOLS)/.$(GLTF_VALIDATOR)-installed
 # Debian's package, installed when missing (as root, or through sudo).
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
+# malloc on transparent huge pages for every process started here (the test processes too):
+# XLA's per-step temporaries then fault in 2 MiB at a time, not 4 KiB (workers/huge_pages.py).
+export GLIBC_TUNABLES ?= glibc.malloc.hugetlb=1
+
 .PHONY: demo test lint install clean chromium
 
 demo: $(STAMP)

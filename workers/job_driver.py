@@ -32,7 +32,7 @@ import ray
 
 from pipeline.config import ReconstructionConfig
 from pipeline.errors import ArtifactNotFound, InputError, TransientError
-from workers import stage_manifest, stage_timings
+from workers import huge_pages, stage_manifest, stage_timings
 from workers.artifact_store import open_store
 from workers.stage_graph import PRODUCTS, method_stages
 from workers.stage_manifest import job_key
@@ -80,8 +80,12 @@ def connect_ray() -> bool:
     """Connect to Ray unless already connected; True if this call connected (see module doc)."""
     if ray.is_initialized():
         return False
-    # Every worker of the job, on any node, turns on that node's compilation cache.
-    runtime_env = {"worker_process_setup_hook": "workers.compile_cache.enable"}
+    # Every worker of the job, on any node, turns on that node's compilation cache and starts
+    # with malloc on huge pages (workers/huge_pages.py).
+    runtime_env = {
+        "worker_process_setup_hook": "workers.compile_cache.enable",
+        "env_vars": huge_pages.variables(),
+    }
     if os.environ.get("RAY_ADDRESS"):
         ray.init(log_to_driver=False, runtime_env=runtime_env)
     else:

@@ -24,7 +24,7 @@ from services.cli import (
     view,
 )
 from services.cli.console import error
-from workers import compile_cache
+from workers import compile_cache, huge_pages
 
 COMMANDS = (sample, poses, reconstruct, demo, view, config_cmd, bench, serve, keys, client)
 
@@ -61,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command != "bench":  # benchmarks count compiling as part of what they measure
         compile_cache.enable()  # before any command loads JAX; inherited by its processes
+    huge_pages.enable()  # for the processes it starts (its Ray's workers, job drivers)
     try:
         return args.run(args)
     except KilnError as err:
