@@ -404,14 +404,17 @@ PRESETS: dict[str, dict[str, Any]] = {
         "ingest": {"max_image_size": 800},
         "poses": {"max_num_features": 4096},
         "data": {"downscale": 2.0},
+        # 1500 steps of 24 final samples: the demo's field in ~8 min on 2 CPU cores (issue 10's
+        # 15-minute demo), for ~1.5 dB of held-out PSNR on the sample against 2000 of 32.
         "field": {
-            "steps": 2000,
+            "steps": 1500,
             "batch_rays": 1024,
             "warmup_steps": 100,
+            "checkpoint_every": 500,
             "grid": {"levels": 8, "log2_table_size": 17, "features": 4, "max_resolution": 512},
             "proposal_grid": {"levels": 6, "log2_table_size": 15, "max_resolution": 128},
             "proposal_samples": (64,),
-            "final_samples": 32,
+            "final_samples": 24,
             "beta_1": (0.01, 0.003),
         },
         "proposal": {

@@ -38,8 +38,8 @@ def add_parser(subparsers) -> None:
         "mesh, simplify, appearance, export, evaluate). Prints the per-stage time table, the "
         "held-out quality table, where scene.glb.gz is and a web-viewer link, and keeps "
         "serving until Ctrl-C (--exit stops after printing); it also checks the recovered "
-        "cameras against the true ones. At the default `preview` preset the field alone takes "
-        "10-17 minutes on 2 CPU cores; `--preset tiny --views 24` takes about 2 minutes in all.",
+        "cameras against the true ones. At the default `preview` preset it takes about 13 "
+        "minutes on 2 CPU cores, 8 of them the field; `--preset tiny --views 24` about 3.",
     )
     parser.add_argument(
         "--out",
