@@ -98,7 +98,11 @@ def test_a_cluster_driver_outlives_the_api_and_a_killed_one_resumes(tmp_path, jo
 def live_tasks(address: str, ray_job_id: str) -> dict[str, int]:
     """The Ray job's tasks that have not ended, {name: worker pid}: as the cluster's state API
     reports them, or whose worker process (both nodes are on this machine) is still alive."""
-    tasks = list_tasks(address=address, filters=[("job_id", "=", ray_job_id)], detail=True)
+    # Every one of them: the state API's default limit (100) fills with the job's progress
+    # actor calls (four a second) within half a minute, and then may leave the field task out.
+    tasks = list_tasks(
+        address=address, filters=[("job_id", "=", ray_job_id)], detail=True, limit=10_000
+    )
     return {
         f"{task.name} ({task.state})": task.worker_pid
         for task in tasks
