@@ -9,11 +9,12 @@ measured at `preview`, a field step went from 0.40-0.43 s to 0.30-0.31 s and the
 Older glibc ignores the tunable, and a kernel with THP off ignores the advice; either way
 nothing breaks.
 
-glibc reads GLIBC_TUNABLES once, when a process starts, so `enable(environ)` sets it for the
-children of the calling process (the local Ray's workers, the drivers the dispatcher starts),
-and `variables(environ)` gives it for Ray's `runtime_env`, which is how the workers of a
-cluster, which do not descend from the process that starts a job, get it. A GLIBC_TUNABLES the
-environment already has is kept, the tunable appended unless it names hugetlb itself.
+glibc reads GLIBC_TUNABLES once, when a process starts. A job's workers, local or on a cluster,
+get it from `variables(environ)` through the job's Ray `runtime_env` (`job_driver.connect_ray`),
+whose `env_vars` apply when a worker process starts. `enable(environ)` sets it for the children
+of the calling process: the CLI calls it for what it starts outside a job (the benchmarks' own
+Ray and processes). A GLIBC_TUNABLES the environment already has is kept, the tunable appended
+unless it names hugetlb itself.
 """
 
 from __future__ import annotations

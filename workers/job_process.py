@@ -40,10 +40,9 @@ def main(argv: list[str] | None = None) -> int:
     # SIGTERM -> KeyboardInterrupt, which run_job turns into cancelling its Ray tasks.
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
 
-    from workers import compile_cache, huge_pages
+    from workers import compile_cache
 
     compile_cache.enable()  # before JAX: a driver on a cluster did not inherit it
-    huge_pages.enable()  # for the local Ray this driver may start
     from workers.job_driver import discard_from, run_job  # Ray and the stages: loaded here
 
     text = args.config_json if args.config_json is not None else args.config.read_text()

@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command != "bench":  # benchmarks count compiling as part of what they measure
         compile_cache.enable()  # before any command loads JAX; inherited by its processes
-    huge_pages.enable()  # for the processes it starts (its Ray's workers, job drivers)
+    huge_pages.enable()  # for the processes it starts outside a job (the benchmarks' own Ray)
     try:
         return args.run(args)
     except KilnError as err:
