@@ -404,13 +404,17 @@ PRESETS: dict[str, dict[str, Any]] = {
         "ingest": {"max_image_size": 800},
         "poses": {"max_num_features": 4096},
         "data": {"downscale": 2.0},
-        # 1500 steps of 24 final samples: the demo's field in ~8 min on 2 CPU cores (issue 10's
-        # 15-minute demo), for ~1.5 dB of held-out PSNR on the sample against 2000 of 32.
+        # 3000 steps of 512 rays, 24 final samples: the demo's field in ~8 min on 2 CPU cores
+        # (issue 10's 15-minute demo). Twice the updates of 1500 steps of 1024 rays in the same
+        # time, +0.8 dB held out on the sample; the per-step eikonal and SfM points halve with
+        # the batch. See docs/architecture.md, "Preview's field".
         "field": {
-            "steps": 1500,
-            "batch_rays": 1024,
-            "warmup_steps": 100,
-            "checkpoint_every": 500,
+            "steps": 3000,
+            "batch_rays": 512,
+            "warmup_steps": 200,
+            "checkpoint_every": 1000,
+            "eikonal_points": 512,
+            "point_samples": 512,
             "grid": {"levels": 8, "log2_table_size": 17, "features": 4, "max_resolution": 512},
             "proposal_grid": {"levels": 6, "log2_table_size": 15, "max_resolution": 128},
             "proposal_samples": (64,),
