@@ -13,7 +13,8 @@ The loss is Barron's (2019) robust loss at alpha = 0, `log(0.5 (x / c)^2 + 1)` w
 channel, averaged over a batch of pixels drawn uniformly from all views. Adam (lazy: it updates
 the batch's vertices only, see below; decoupled weight decay), the learning rate decaying
 log-linearly from `lr_init` to `lr_final` (BakedSDF: 1e-3 -> 1e-4 -> 1e-5 over 150k steps,
-1e-4 at the middle).
+1e-4 at the middle). Data-parallel over the devices of a mesh (pixel_sharding.py): each device
+draws its rows of every batch from its own share of the pixels; one device is the default.
 """
 
 from __future__ import annotations
@@ -26,9 +27,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh
 
 from pipeline.cameras import Camera
 from pipeline.config import AppearanceConfig
+from pipeline.pixel_sharding import (
+    ShardedPixels,
+    batch_mean,
+    gather_batch,
+    parallel_fit_step,
+    replicate,
+    shard_pixels,
+    single_device_mesh,
+)
 from pipeline.rasteriser import Raster
 from pipeline.rays import camera_rays
 from pipeline.spherical_gaussians import KEYS, NEAR_LOBES, lobe_mask, shade
@@ -181,26 +192,32 @@ def fit_appearance(
     *,
     seed: int = 0,
     progress: Callable[[FitProgress], None] | None = None,
+    mesh: Mesh | None = None,
 ) -> FitResult:
-    """Optimise `initial` logits (init_params) against every pixel for `config.steps` steps."""
-    data = {name: jnp.asarray(getattr(pixels, name)) for name in Pixels.__annotations__}
-    params = jax.tree_util.tree_map(jnp.asarray, initial)
-    step_fn = _make_step(config, len(pixels))
-    return run_fit(step_fn, params, init_lazy_adam(params), data, config, seed, progress)
+    """Optimise `initial` logits (init_params) against every pixel for `config.steps` steps,
+    data-parallel over the devices of `mesh` (pixel_sharding.py; default: one device)."""
+    mesh = mesh if mesh is not None else single_device_mesh()
+    shards = shard_pixels({name: getattr(pixels, name) for name in Pixels.__annotations__}, mesh)
+    params = replicate(jax.tree_util.tree_map(jnp.asarray, initial), mesh)
+    update = vertex_update(config, len(initial["diffuse"]))
+    step_fn = parallel_fit_step(update, mesh, config.batch_pixels)
+    state = replicate(init_lazy_adam(params), mesh)
+    return run_fit(step_fn, params, state, shards, config, seed, progress)
 
 
 def run_fit(
     step_fn: Callable,
     params: dict,
     state,
-    data: dict,
+    data: ShardedPixels,
     config: AppearanceConfig,
     seed: int,
     progress: Callable[[FitProgress], None] | None,
 ) -> FitResult:
-    """The fitting loop both appearance models share: `config.steps` calls of
-    `step_fn(params, state, data, key) -> (params, state, loss, mse)`, a report every
-    `config.log_every` steps; the result's params as numpy arrays."""
+    """The fitting loop every appearance model shares: `config.steps` calls of
+    `step_fn(params, state, data, key) -> (params, state, loss, mse)`
+    (pixel_sharding.parallel_fit_step), a report every `config.log_every` steps; the
+    result's params as numpy arrays."""
     root = jax.random.PRNGKey(seed)
     result = FitResult(params)
     start = window = time.perf_counter()
@@ -247,19 +264,27 @@ def _adam(p, g, m, v, lr, t, weight_decay):
     return p - lr * (m_hat / (jnp.sqrt(v_hat) + EPS) + weight_decay * p), m, v
 
 
-def _make_step(config: AppearanceConfig, count: int):
+def vertex_update(config: AppearanceConfig, vertex_count: int) -> Callable:
+    """One device's part of a step on its rows of the batch (pixel_sharding.py): the batch's
+    vertices are gathered from every device's corners, so every replica updates the same
+    rows by the same whole-batch gradient."""
     schedule = learning_rate(config)
 
-    def step(params, state, data, key):
-        index = jax.random.randint(key, (config.batch_pixels,), 0, count)
-        batch = {name: value[index] for name, value in data.items()}
+    def update(params, state, batch):
         flat = batch["corners"].reshape(-1)
-        vertex_count = params["diffuse"].shape[0]
-        # The batch's vertices, padded with an out-of-range id (gathers clamp, scatters drop).
-        rows, local = jnp.unique(flat, size=flat.size, fill_value=vertex_count, return_inverse=True)
+        every = gather_batch(flat)
+        # The batch's vertices, padded with an out-of-range id (gathers clamp, scatters drop),
+        # sorted, so a corner's place among them is a binary search.
+        rows = jnp.unique(every, size=every.size, fill_value=vertex_count)
+        local = jnp.searchsorted(rows, flat).astype(jnp.int32)
         sub = {key: params[key][rows] for key in KEYS} | {"clear": params["clear"]}
-        local_batch = batch | {"corners": local.reshape(-1, 3).astype(jnp.int32)}
-        (loss, mse), grads = jax.value_and_grad(loss_fn, has_aux=True)(sub, local_batch)
+        local_batch = batch | {"corners": local.reshape(-1, 3)}
+
+        def whole_batch_loss(sub):
+            loss, mse = loss_fn(sub, local_batch)
+            return batch_mean(loss), batch_mean(mse)
+
+        (loss, mse), grads = jax.value_and_grad(whole_batch_loss, has_aux=True)(sub)
         t = state["step"] + 1
         lr = schedule(state["step"])
         new_params, new_m, new_v = dict(params), dict(state["m"]), dict(state["v"])
@@ -278,4 +303,4 @@ def _make_step(config: AppearanceConfig, count: int):
         new_params["clear"], new_m["clear"], new_v["clear"] = p, m, v
         return new_params, {"m": new_m, "v": new_v, "step": t}, loss, mse
 
-    return jax.jit(step, donate_argnums=(0, 1))
+    return update

@@ -319,8 +319,26 @@ class AppearanceConfig(StrictModel):
     voxel_resolution: int = Field(
         64, ge=4, le=512, description="texels per side of the voxel grid over [-2, 2]^3"
     )
+    parameterisation: Literal["vertices", "hash_grid"] = Field(
+        "vertices",
+        description="model A's attributes: stored per vertex, or predicted at each vertex by "
+        "a hash grid and a small MLP (BakedSDF's choice for meshes of hundreds of millions of "
+        "vertices: the trained state grows with the grid, not the mesh); exported per vertex "
+        "either way",
+    )
+    hash_grid: HashGridConfig = HashGridConfig(
+        levels=18, log2_table_size=21, features=2, min_resolution=16, max_resolution=8192
+    )
+    hash_hidden: int = Field(64, ge=8, description="width of the hash grid's decoder MLP")
+    hash_init_steps: int = Field(
+        500,
+        ge=0,
+        description="hash_grid: steps fitting the grid to the field's vertex colours first",
+    )
     steps: int = Field(20_000, ge=1, description="optimiser steps (BakedSDF: 150,000)")
-    batch_pixels: int = Field(16_384, ge=64, description="training pixels per step")
+    batch_pixels: int = Field(
+        16_384, ge=64, description="training pixels per step, over all devices"
+    )
     lr_init: float = Field(1e-2, gt=0, description="log-linear decay from here ...")
     lr_final: float = Field(1e-4, gt=0, description="... to here at the last step")
     weight_decay: float = Field(0.1, ge=0, description="decoupled (AdamW) weight decay")
@@ -349,6 +367,16 @@ class ReconstructionConfig(StrictModel):
         if self.appearance.model is not None:
             return self.appearance.model
         return "triplane" if self.method == "bog" else "vertex"
+
+    @model_validator(mode="after")
+    def _hash_grid_needs_vertices(self) -> ReconstructionConfig:
+        if self.appearance.parameterisation == "hash_grid" and self.appearance_model() != "vertex":
+            raise ValueError(
+                "appearance.parameterisation=hash_grid predicts the per-vertex model's "
+                f"attributes, but this job fits the {self.appearance_model()!r} model: set "
+                "appearance.model=vertex, or leave appearance.parameterisation at 'vertices'"
+            )
+        return self
 
 
 # Each preset is a set of overrides on the base config (design.md, "Presets").
@@ -398,6 +426,8 @@ PRESETS: dict[str, dict[str, Any]] = {
             "log_every": 50,
             "triplane_resolution": 128,
             "voxel_resolution": 32,
+            "hash_grid": {"levels": 8, "log2_table_size": 15, "max_resolution": 512},
+            "hash_init_steps": 100,
         },
     },
     "preview": {
@@ -446,6 +476,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "batch_pixels": 8192,
             "triplane_resolution": 256,
             "voxel_resolution": 32,
+            "hash_grid": {"levels": 12, "log2_table_size": 18, "max_resolution": 2048},
         },
     },
     "standard": {},

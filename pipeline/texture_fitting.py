@@ -17,7 +17,7 @@ drawn in the fitted clear colour, the learning rate log-linear from `lr_init` to
 The optimiser is dense Adam with decoupled weight decay (optax.adamw): a step reads and writes
 every texel and its two moments (the tables are small next to model A's per-vertex tables of a
 large mesh), and weight decay pulls every logit towards 0, the neutral texel 0.5, which adds
-nothing to a feature.
+nothing to a feature. Data-parallel over the devices of a mesh as model A (pixel_sharding.py).
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh
 
 from pipeline import appearance_fitting
 from pipeline.appearance_fitting import (
@@ -40,6 +41,13 @@ from pipeline.appearance_fitting import (
     run_fit,
 )
 from pipeline.config import AppearanceConfig
+from pipeline.pixel_sharding import (
+    batch_mean,
+    parallel_fit_step,
+    replicate,
+    shard_pixels,
+    single_device_mesh,
+)
 from pipeline.volume_textures import logit_texel, shade_points, surface_points
 
 POINT_CHUNK = 1 << 18  # pixels per call when computing surface points
@@ -64,12 +72,12 @@ def pixel_points(pixels: Pixels, vertices: np.ndarray) -> np.ndarray:
 
 def pixel_data(pixels: Pixels, vertices: np.ndarray) -> dict:
     """What the loop samples batches from: `points` [N, 3] (pixel_points), `dirs` [N, 3], `hit`
-    [N], `rgb` [N, 3], as device arrays."""
+    [N], `rgb` [N, 3], as host arrays."""
     return {
-        "points": jnp.asarray(pixel_points(pixels, vertices)),
-        "dirs": jnp.asarray(pixels.dirs),
-        "hit": jnp.asarray(pixels.hit),
-        "rgb": jnp.asarray(pixels.rgb),
+        "points": pixel_points(pixels, vertices),
+        "dirs": pixels.dirs,
+        "hit": pixels.hit,
+        "rgb": pixels.rgb,
     }
 
 
@@ -101,17 +109,21 @@ def optimiser(config: AppearanceConfig) -> optax.GradientTransformation:
     return optax.adamw(learning_rate(config), weight_decay=config.weight_decay)
 
 
-def _make_step(config: AppearanceConfig, count: int):
+def texture_update(config: AppearanceConfig) -> tuple[optax.GradientTransformation, Callable]:
+    """The optimiser and one device's part of a step on its rows of the batch
+    (pixel_sharding.py): the gradient of the whole batch's loss, the same on every replica."""
     tx = optimiser(config)
 
-    def step(params, state, data, key):
-        index = jax.random.randint(key, (config.batch_pixels,), 0, count)
-        batch = {name: value[index] for name, value in data.items()}
-        (loss, mse), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch)
+    def update(params, state, batch):
+        def whole_batch_loss(params):
+            loss, mse = loss_fn(params, batch)
+            return batch_mean(loss), batch_mean(mse)
+
+        (loss, mse), grads = jax.value_and_grad(whole_batch_loss, has_aux=True)(params)
         updates, state = tx.update(grads, state, params)
         return optax.apply_updates(params, updates), state, loss, mse
 
-    return tx, jax.jit(step, donate_argnums=(0, 1))
+    return tx, update
 
 
 def fit_textures(
@@ -122,10 +134,15 @@ def fit_textures(
     *,
     seed: int = 0,
     progress: Callable[[FitProgress], None] | None = None,
+    mesh: Mesh | None = None,
 ) -> FitResult:
     """Optimise `initial` logits (volume_textures.init_params) against every pixel of the mesh
-    with `vertices` [V, 3] for `config.steps` steps; float32 logits in the result."""
-    data = pixel_data(pixels, vertices)
+    with `vertices` [V, 3] for `config.steps` steps, data-parallel over the devices of `mesh`
+    (default: one device); float32 logits in the result."""
+    mesh = mesh if mesh is not None else single_device_mesh()
+    shards = shard_pixels(pixel_data(pixels, vertices), mesh)
     params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), initial)
-    tx, step_fn = _make_step(config, len(pixels))
-    return run_fit(step_fn, params, tx.init(params), data, config, seed, progress)
+    tx, update = texture_update(config)
+    step_fn = parallel_fit_step(update, mesh, config.batch_pixels)
+    state = replicate(tx.init(params), mesh)
+    return run_fit(step_fn, replicate(params, mesh), state, shards, config, seed, progress)

@@ -12,6 +12,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -38,7 +39,7 @@ from workers.directory_store import DirectoryStore
 from workers.headless_chromium import Chromium
 from workers.job_driver import run_job, upload_source
 from workers.stage_graph import METHODS
-from workers.stages import field
+from workers.stages import appearance, field
 from workers.stages.base import Stage
 from workers.stages.evaluate import ROWS as EVALUATION_ROWS
 from workers.viewer_driver import ViewerPage, serve_folder
@@ -234,6 +235,29 @@ def test_the_export_folder_opens_in_the_viewer(job, chromium_executable):
     # Measured 34.03 dB on a63c9f0 (35 was the bound before); the cause of the drop is not
     # found yet (session note): the 40 x 40 view is decided by its silhouette pixels.
     assert psnr(drawn.astype(np.float32) / 255.0, reference) >= 33.5
+
+
+def test_the_hash_grid_parameterisation_fits_the_same_job(job, tmp_path):
+    """`appearance.parameterisation=hash_grid` rerun on a copy of the finished job: the grid
+    predicts the per-vertex codes, which are stored in the layout export reads, and it fits
+    the photos about as well as the per-vertex attributes do."""
+    store = DirectoryStore(tmp_path / "store")
+    shutil.copytree(job["store"].root / "jobs", store.root / "jobs")
+    config = job["config"].model_copy(deep=True)
+    appearance_settings = config.appearance.model_copy(
+        update={"parameterisation": "hash_grid", "hash_init_steps": 100}
+    )
+    config = config.model_copy(update={"appearance": appearance_settings})
+    figures = appearance.run(store, JOB, config, lambda fraction, message: None)
+    per_vertex = job["result"].figures["appearance"]
+    assert figures["parameterisation"] == "hash_grid" and figures["devices"] == 1
+    assert figures["train_psnr"] > per_vertex["train_psnr"] - 2.0, (figures, per_vertex)
+    codes = np.load(job_file(store, "appearance/codes.npz"))
+    before = np.load(job_file(job["store"], "appearance/codes.npz"))
+    assert {k: codes[k].shape for k in before} == {k: before[k].shape for k in before}
+    assert codes["diffuse"].dtype == np.uint8
+    grid = np.load(job_file(store, "appearance/hash_grid.npz"))
+    assert "grid" in grid and "decoder.0.w" in grid
 
 
 def test_artifact_layout_and_checksums(job):

@@ -5,7 +5,9 @@ the masked scene's background (else the mean of the pixels that hit nothing), an
 job's appearance model (`ReconstructionConfig.appearance_model`) with 8-bit quantisation in the
 loop, starting from the field's colour at each vertex seen head on
 (workers/stages/field_colours.py: the SDF field's or the opacity grid's):
-- `vertex` (BakedSDF): per-vertex diffuse + spherical Gaussians (pipeline/appearance_fitting.py);
+- `vertex` (BakedSDF): per-vertex diffuse + spherical Gaussians (pipeline/appearance_fitting.py),
+  stored per vertex or, with `appearance.parameterisation=hash_grid`, predicted at each vertex
+  by a hash grid (pipeline/vertex_hash_grid.py) and exported per vertex all the same;
 - `triplane` (BOG): triplanes + a low-resolution voxel grid of features decoded to diffuse +
   spherical Gaussians (pipeline/volume_textures.py, pipeline/texture_fitting.py), the vertex
   colours splatted into the voxel grid to start.
@@ -14,11 +16,14 @@ Writes:
                            sharpness [V, 3], clear [3]; bool near [F]
   appearance/textures.npz  triplane: uint8 planes [3, P, P, 24], voxels [V, V, V, 24], clear [3]
   appearance/params.npz    the fitted logits (float32), for the unquantised evaluation row
+  appearance/hash_grid.npz vertex with appearance.parameterisation=hash_grid: the trained
+                           tables and decoder (pipeline/vertex_hash_grid.py), flattened
   appearance/fit.json      the model and the loss / PSNR history
   appearance/cameras.json  the training cameras (normalised scene coordinates, by photo name):
                            the viewer's "jump to a training camera" list
-Figures: model, vertices, faces, near_share (vertex), texels (triplane), pixels, steps,
-train_psnr, pixels_per_s, fit_s.
+The fit is data-parallel over every device the stage's task holds (pipeline/pixel_sharding.py).
+Figures: model, vertices, faces, near_share and parameterisation (vertex), texels (triplane),
+pixels, devices, steps, train_psnr, pixels_per_s, fit_s.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from pipeline import texture_fitting, volume_textures
@@ -38,7 +44,9 @@ from pipeline.appearance_fitting import (
     view_pixels,
 )
 from pipeline.config import ReconstructionConfig
+from pipeline.data_parallel import data_mesh
 from pipeline.spherical_gaussians import near_faces
+from pipeline.vertex_hash_grid import fit_hash_grid
 from workers.artifact_store import ArtifactStore
 from workers.mesh_artifacts import get_mesh
 from workers.rasterisation import rasterise_on_ray, whole_raster
@@ -79,6 +87,8 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
     diffuse = colours.head_on(vertices, faces)
     settings = config.appearance
     model = config.appearance_model()
+    # Data-parallel over every device the task was given (its GPUs; one CPU device).
+    device_mesh = data_mesh(jax.local_devices())
 
     def report(p: FitProgress) -> None:
         fraction = RASTER_SHARE + (1 - RASTER_SHARE) * p.step / p.steps
@@ -94,17 +104,29 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
             config.seed,
         )
         result = texture_fitting.fit_textures(
-            pixels, vertices, initial, settings, seed=config.seed, progress=report
+            pixels, vertices, initial, settings, seed=config.seed, progress=report, mesh=device_mesh
         )
         textures = texture_fitting.to_uint8(result.params)
         store.put_arrays(job_key(job_id, f"{FOLDER}/textures.npz"), **textures)
         figures = {"texels": int(textures["planes"][..., 0].size + textures["voxels"][..., 0].size)}
     else:
-        initial = init_params(len(vertices), diffuse, clear, config.seed)
-        result = fit_appearance(pixels, initial, settings, seed=config.seed, progress=report)
+        if settings.parameterisation == "hash_grid":
+            result, grid = fit_hash_grid(
+                pixels, vertices, diffuse, clear, settings, seed=config.seed, progress=report,
+                mesh=device_mesh,
+            )  # fmt: skip
+            store.put_arrays(job_key(job_id, f"{FOLDER}/hash_grid.npz"), **flat_arrays(grid))
+        else:
+            initial = init_params(len(vertices), diffuse, clear, config.seed)
+            result = fit_appearance(
+                pixels, initial, settings, seed=config.seed, progress=report, mesh=device_mesh
+            )
         codes = to_uint8(result.params)
         store.put_arrays(job_key(job_id, f"{FOLDER}/codes.npz"), near=near, **codes)
-        figures = {"near_share": float(near.mean()) if len(near) else 0.0}
+        figures = {
+            "near_share": float(near.mean()) if len(near) else 0.0,
+            "parameterisation": settings.parameterisation,
+        }
     store.put_arrays(job_key(job_id, f"{FOLDER}/params.npz"), **result.params)
     history = [vars(h) for h in result.history]
     store.put_json(job_key(job_id, f"{FOLDER}/fit.json"), {"model": model, "history": history})
@@ -120,6 +142,7 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
         "faces": int(len(faces)),
         **figures,
         "pixels": int(len(pixels)),
+        "devices": device_mesh.devices.size,
         "steps": settings.steps,
         "train_psnr": round(last.psnr, 2),
         "pixels_per_s": round(last.pixels_per_s),
@@ -132,3 +155,12 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
 def fitted_model(store: ArtifactStore, job_id: str) -> str:
     """The appearance model the job's appearance stage fitted (`vertex` or `triplane`)."""
     return store.get_json(job_key(job_id, f"{FOLDER}/fit.json")).get("model", "vertex")
+
+
+def flat_arrays(tree) -> dict[str, np.ndarray]:
+    """A pytree's leaves by their path ("decoder.0.w"), for `put_arrays`."""
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return {
+        ".".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path): np.asarray(leaf)
+        for path, leaf in leaves
+    }
