@@ -32,9 +32,9 @@ from jax.sharding import Mesh
 from pipeline.cameras import Camera
 from pipeline.config import AppearanceConfig
 from pipeline.pixel_sharding import (
+    AXIS,
     ShardedPixels,
     batch_mean,
-    gather_batch,
     parallel_fit_step,
     replicate,
     shard_pixels,
@@ -272,7 +272,7 @@ def vertex_update(config: AppearanceConfig, vertex_count: int) -> Callable:
 
     def update(params, state, batch):
         flat = batch["corners"].reshape(-1)
-        every = gather_batch(flat)
+        every = jax.lax.all_gather(flat, AXIS, tiled=True)
         # The batch's vertices, padded with an out-of-range id (gathers clamp, scatters drop),
         # sorted, so a corner's place among them is a binary search.
         rows = jnp.unique(every, size=every.size, fill_value=vertex_count)
@@ -280,11 +280,8 @@ def vertex_update(config: AppearanceConfig, vertex_count: int) -> Callable:
         sub = {key: params[key][rows] for key in KEYS} | {"clear": params["clear"]}
         local_batch = batch | {"corners": local.reshape(-1, 3)}
 
-        def whole_batch_loss(sub):
-            loss, mse = loss_fn(sub, local_batch)
-            return batch_mean(loss), batch_mean(mse)
-
-        (loss, mse), grads = jax.value_and_grad(whole_batch_loss, has_aux=True)(sub)
+        (loss, mse), grads = jax.value_and_grad(loss_fn, has_aux=True)(sub, local_batch)
+        loss, mse, grads = batch_mean((loss, mse, grads))
         t = state["step"] + 1
         lr = schedule(state["step"])
         new_params, new_m, new_v = dict(params), dict(state["m"]), dict(state["v"])

@@ -4,11 +4,17 @@ Every appearance fit (per-vertex SGs, their hash-grid parameterisation, BOG's vo
 samples uniform batches of all training pixels and takes one optimiser step per batch. Here
 each device of a 1-D mesh (`data_parallel.data_mesh`, axis "data") holds an equal share of the
 pixels, draws its `batch_pixels / devices` rows of every batch from its own share, and renders
-them with a replica of the parameters. The loss is the mean over the whole batch (`pmean` of
-the devices' means, which are over equal counts), and its gradient is taken of that mean:
-inside `shard_map` the gradient of a replicated value already sums the devices' contributions,
-so the gradient of the `pmean`-ed loss is the whole batch's gradient, and every device applies
-the same update. With a one-device mesh it is plain fitting, through the same code.
+them with a replica of the parameters. Each device takes the gradient of its own rows' mean
+loss; the `pmean` of those over the mesh (`batch_mean`; equal counts) is the whole batch's
+gradient, so every device applies the same update. With a one-device mesh it is plain
+fitting, through the same code.
+
+The steps are mapped with `check_vma=False`: JAX's replication typing would instead sum the
+devices' gradients of the replicated parameters itself, but on CPU it made the hash-grid step
+5.5x slower (445 ms against 80 ms at preview's sizes, one device). Without it, nothing
+checks that the outputs declared replicated are: the update must reduce with `batch_mean`
+(or gather with `all_gather`) before it changes a parameter, which the tests check by
+comparing one device with two on the same batches.
 
 `ShardedPixels` is a pytree: `data` {name: [D * S, ...]} split over the mesh by rows, `counts`
 [D] the real rows of each share (the last share is padded to S rows; pad rows are never drawn).
@@ -22,7 +28,6 @@ from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -83,19 +88,10 @@ def local_batch(shards: ShardedPixels, key, size: int) -> dict:
     return {name: value[index] for name, value in shards.data.items()}
 
 
-def gather_batch(value):
-    """Inside `shard_map`: every device's `value` [n, ...] concatenated in device order,
-    [D * n, ...], typed as replicated (`all_gather`'s result is typed per device, so it could
-    not feed a replicated output): each device's rows placed in its own slot, then a `psum`."""
-    devices = jax.lax.psum(1, AXIS)
-    slots = jnp.zeros((devices, *value.shape), value.dtype)
-    slots = slots.at[jax.lax.axis_index(AXIS)].set(value)
-    return jax.lax.psum(slots, AXIS).reshape(devices * value.shape[0], *value.shape[1:])
-
-
-def batch_mean(value):
-    """Inside `shard_map`: the mean over the whole batch of a per-device mean (equal counts)."""
-    return jax.lax.pmean(value, AXIS)
+def batch_mean(tree):
+    """Inside `shard_map`: the whole batch's mean of per-device means over equal counts (a loss,
+    or a pytree of gradients)."""
+    return jax.lax.pmean(tree, AXIS)
 
 
 def parallel_fit_step(update: Callable, mesh: Mesh, batch_pixels: int) -> Callable:
@@ -108,7 +104,11 @@ def parallel_fit_step(update: Callable, mesh: Mesh, batch_pixels: int) -> Callab
         return update(params, state, local_batch(shards, key, size))
 
     mapped = jax.shard_map(
-        body, mesh=mesh, in_specs=(REPLICATED, REPLICATED, SPLIT, REPLICATED), out_specs=REPLICATED
+        body,
+        mesh=mesh,
+        in_specs=(REPLICATED, REPLICATED, SPLIT, REPLICATED),
+        out_specs=REPLICATED,
+        check_vma=False,  # see the module docstring
     )
     return jax.jit(mapped, donate_argnums=(0, 1))
 
@@ -117,6 +117,10 @@ def parallel_update(update: Callable, mesh: Mesh) -> Callable:
     """`update` over an explicit batch split over the mesh (rows), jitted: what a step does
     after drawing its batch (tests compare device counts on the same batch with it)."""
     mapped = jax.shard_map(
-        update, mesh=mesh, in_specs=(REPLICATED, REPLICATED, SPLIT), out_specs=REPLICATED
+        update,
+        mesh=mesh,
+        in_specs=(REPLICATED, REPLICATED, SPLIT),
+        out_specs=REPLICATED,
+        check_vma=False,
     )
     return jax.jit(mapped)

@@ -115,11 +115,8 @@ def texture_update(config: AppearanceConfig) -> tuple[optax.GradientTransformati
     tx = optimiser(config)
 
     def update(params, state, batch):
-        def whole_batch_loss(params):
-            loss, mse = loss_fn(params, batch)
-            return batch_mean(loss), batch_mean(mse)
-
-        (loss, mse), grads = jax.value_and_grad(whole_batch_loss, has_aux=True)(params)
+        (loss, mse), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch)
+        loss, mse, grads = batch_mean((loss, mse, grads))
         updates, state = tx.update(grads, state, params)
         return optax.apply_updates(params, updates), state, loss, mse
 

@@ -141,12 +141,12 @@ def hash_update(config: AppearanceConfig, spec: HashGridSpec, tx) -> Callable:
         )
         local_batch = batch | {"corners": local.reshape(-1, 3).astype(jnp.int32)}
 
-        def whole_batch_loss(params):
+        def batch_loss(params):
             logits = vertex_logits(params, positions[rows], spec)
-            loss, mse = af.loss_fn(logits | {"clear": params["clear"]}, local_batch)
-            return batch_mean(loss), batch_mean(mse)
+            return af.loss_fn(logits | {"clear": params["clear"]}, local_batch)
 
-        (loss, mse), grads = jax.value_and_grad(whole_batch_loss, has_aux=True)(params)
+        (loss, mse), grads = jax.value_and_grad(batch_loss, has_aux=True)(params)
+        loss, mse, grads = batch_mean((loss, mse, grads))
         updates, opt = tx.update(grads, state["opt"], params)
         params = optax.apply_updates(params, updates)
         return params, {"opt": opt, "positions": positions}, loss, mse
