@@ -54,19 +54,24 @@ def contraction_scale(points: np.ndarray, directions: np.ndarray) -> np.ndarray:
 
 
 def surface_points(depth: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-    """The world points a depth map saw and their unit ray directions, each [P, 3] float64
-    (pixels with a finite positive depth only)."""
-    seen = np.isfinite(depth) & (depth > 0)
+    """The world points a depth map saw and their unit ray directions, each [3, P] float64
+    (component-major; pixels with a finite positive depth only, in raster order)."""
+    seen = np.flatnonzero((depth > 0) & (depth < np.inf))  # NaN fails both
     intrinsics = (camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height)
-    local = _camera_frame_rays(*intrinsics)[seen]
-    dirs = np.einsum("pj,ij->pi", local, camera.rotation)
-    return camera.centre + dirs * (depth[seen] / local[:, 2])[:, None], dirs
+    local = np.take(_camera_frame_rays(*intrinsics), seen, axis=1)
+    r = camera.rotation  # by hand: numpy's matmul is slow for 3 x 3 against many points
+    dirs = np.stack(
+        [r[k, 0] * local[0] + r[k, 1] * local[1] + r[k, 2] * local[2] for k in range(3)]
+    )
+    return camera.centre[:, None] + dirs * (depth.ravel()[seen] / local[2]), dirs
 
 
 @functools.lru_cache(maxsize=4)
 def _camera_frame_rays(fx: float, fy: float, cx: float, cy: float, width: int, height: int):
-    """[H, W, 3] unit ray directions of every pixel centre in the camera frame (read-only)."""
+    """[3, H * W] unit ray directions of every pixel centre in the camera frame, raster order
+    (read-only)."""
     dirs = pixel_rays(np.array([fx, fy, cx, cy]), np.eye(4)[:3], image_uv(width, height))[1]
+    dirs = np.ascontiguousarray(dirs.reshape(-1, 3).T)
     dirs.setflags(write=False)
     return dirs
 
@@ -95,34 +100,39 @@ def coarse_pixels(
     first = np.clip(np.floor(low / b), 0, n - 1)
     last = np.clip(np.floor(high / b), 0, n - 1)
     coarse = np.zeros(depth.shape, bool)
-    coarse[np.isfinite(depth) & (depth > 0)] = np.any(last - first >= _MAX_SPAN, axis=1)
+    coarse[np.isfinite(depth) & (depth > 0)] = np.any(last - first >= _MAX_SPAN, axis=0)
     return coarse
 
 
 def _pixel_boxes(depth, camera: Camera, grid: BlockGrid, truncation: float):
-    """(low, high), each [P, 3] in grid units: the box of each seen pixel's band, in the raster
+    """(low, high), each [3, P] in grid units: the box of each seen pixel's band, in the raster
     order of the pixels with a finite positive depth."""
     points, dirs = surface_points(depth, camera)
     pixel = 0.75 / min(camera.fx, camera.fy)  # the widest a pixel's frustum is, per unit depth
     # Bands wholly inside the unit ball need no contraction: their ends are mu away in the world.
-    in_ball = np.linalg.norm(points, axis=1) + truncation <= 1.0
+    in_ball = np.sqrt(np.einsum("ip,ip->p", points, points)) + truncation <= 1.0
+    if in_ball.all():  # the common case of a bounded scene: no copies
+        return _band_boxes(points, dirs, camera, grid, truncation, pixel, False)
     low, high = np.zeros_like(points), np.zeros_like(points)
     for part, contracted in ((in_ball, False), (~in_ball, True)):
         if part.any():
-            box = _band_boxes(points[part], dirs[part], camera, grid, truncation, pixel, contracted)
-            low[part], high[part] = box
+            p, d = points[:, part], dirs[:, part]
+            box = _band_boxes(p, d, camera, grid, truncation, pixel, contracted)
+            low[:, part], high[:, part] = box
     return low, high
 
 
 def _band_boxes(p, d, camera, grid, truncation, pixel, contracted):
-    """Boxes (low, high), each [P, 3] in grid units, holding the bands around points p [P, 3]
-    along d [P, 3]; `contracted=False` treats space as the unit ball's (straight, no bend)."""
-    distance = np.linalg.norm(p - camera.centre, axis=1)
+    """Boxes (low, high), each [3, P] in grid units, holding the bands around points p [3, P]
+    along d [3, P]; `contracted=False` treats space as the unit ball's (straight, no bend)."""
+    rel = p - camera.centre[:, None]
+    distance = np.sqrt(np.einsum("ip,ip->p", rel, rel))
     if not contracted:
         centre = (p - grid.lo) / grid.voxel
         grow = np.abs(d) * (truncation / grid.voxel)
-        grow += (1e-3 + (distance + truncation) * pixel / grid.voxel)[:, None]
+        grow += 1e-3 + (distance + truncation) * (pixel / grid.voxel)
         return centre - grow, centre + grow
+    p, d = p.T, d.T  # [P, 3] for `contract`
     front, back = (_band_length(p, d, sign * truncation) for sign in (-1.0, 1.0))
     # A pixel's frustum is `pixel * depth` wide, and `contract` widens nothing by more than
     # (2 - 1/r) / r <= 2 / r beyond radius r: two bounds on its contracted width.
@@ -134,7 +144,7 @@ def _band_boxes(p, d, camera, grid, truncation, pixel, contracted):
     middle = (contract(p) - grid.lo) / grid.voxel
     low = np.minimum(np.minimum(ends[0], ends[1]), middle) - pad
     high = np.maximum(np.maximum(ends[0], ends[1]), middle) + pad
-    return low, high
+    return low.T, high.T
 
 
 def _band_length(points: np.ndarray, dirs: np.ndarray, chord: float) -> np.ndarray:
@@ -153,31 +163,31 @@ _MAX_SPAN = 4  # blocks a box may span along an axis
 
 
 def _box_keys(low: np.ndarray, high: np.ndarray, grid: BlockGrid) -> np.ndarray:
-    """Sorted unique keys of the blocks that boxes [low, high] ([P, 3] grid units) overlap,
+    """Sorted unique keys of the blocks that boxes [low, high] ([3, P] grid units) overlap,
     the boxes clipped to the grid (those wholly outside it dropped). Boxes are first reduced to
     distinct (first block, span) codes, as neighbouring pixels give nearly the same box."""
     n, b = grid.blocks_per_axis, grid.block_cells
     low = np.floor(low / b).astype(np.int64)
     high = np.floor(high / b).astype(np.int64)
-    if len(low) and (low.min() < 0 or high.max() >= n):
-        outside = (high < 0) | (low >= n)
-        inside = ~(outside[:, 0] | outside[:, 1] | outside[:, 2])
-        low, high = np.clip(low[inside], 0, n - 1), np.clip(high[inside], 0, n - 1)
+    if low.size and (low.min() < 0 or high.max() >= n):
+        inside = ~((high < 0) | (low >= n)).any(axis=0)
+        low, high = np.clip(low[:, inside], 0, n - 1), np.clip(high[:, inside], 0, n - 1)
     span = high - low
-    if len(span) and span.max() >= _MAX_SPAN:
+    if span.size and span.max() >= _MAX_SPAN:
         raise InputError(
             f"the depth map is too coarse for this grid: a pixel's truncation band spans more "
             f"than {_MAX_SPAN} blocks of {b} voxels; render depth maps with more pixels, or use "
             f"larger blocks or a coarser grid"
         )
-    if len(span) == 0:  # a view that saw no surface (or none on the grid) bands nothing
+    if span.size == 0:  # a view that saw no surface (or none on the grid) bands nothing
         return np.zeros(0, np.int64)
     m = _MAX_SPAN
-    codes = (block_keys(low, grid) * m + span[:, 0]) * m * m + span[:, 1] * m + span[:, 2]
+    first = (low[0] * n + low[1]) * n + low[2]  # block_keys of the first blocks
+    codes = ((first * m + span[0]) * m + span[1]) * m + span[2]
     codes = unique_keys(codes[np.r_[True, codes[1:] != codes[:-1]]])  # raster neighbours repeat
     first, code = np.divmod(codes, m**3)
     keys = []
-    for value in np.unique(code):  # one of at most m^3 spans
+    for value in np.flatnonzero(np.bincount(code, minlength=m**3)):  # at most m^3 spans
         sx, sy, sz = value // (m * m), (value // m) % m, value % m
         offsets = (np.arange(sx + 1)[:, None, None] * n + np.arange(sy + 1)[:, None]) * n
         offsets = (offsets + np.arange(sz + 1)).ravel()
@@ -191,7 +201,8 @@ def unique_keys(keys: np.ndarray) -> np.ndarray:
         return keys
     low, high = int(keys.min()), int(keys.max())
     if high - low > 16 * len(keys):
-        return np.unique(keys)
+        keys = np.sort(keys)  # numpy 2's np.unique hashes first: several times slower
+        return keys[np.r_[True, keys[1:] != keys[:-1]]]
     marks = np.zeros(high - low + 1, bool)
     marks[keys - low] = True
     return np.flatnonzero(marks) + low

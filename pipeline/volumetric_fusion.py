@@ -40,15 +40,16 @@ voxels the band votes put inside, wherever they are, so a block allocated for a 
 gets the free votes of earlier ones. Blocks wholly inside the
 unit ball are projected with one affine map per block; others map every voxel through
 `uncontract`. Arrays go through numpy in chunks that fit the cache, on a few threads (numpy
-releases the GIL).
+releases the GIL): the first pass's views, and each view's chunks in the other two.
 """
 
 from __future__ import annotations
 
 import functools
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Literal
 
@@ -176,13 +177,13 @@ def _signed_distance(view: _View, x, y, z, positions, truncation: float) -> np.n
     pixel += _pixel_index(x, cam.fx, cam.cx, cam.width)
     if behind is not None:
         pixel[behind] = 0  # the border: no vote
-    t = view.padded[pixel]
+    t = np.take(view.padded, pixel)  # twice as fast as view.padded[pixel]
     if positions is not None:
         t = _contracted_distance(positions, cam, t)
     else:
         # |p| / z = sqrt(1 + x^2 + y^2) turns the z difference into the distance along the ray.
-        ray = x * x
-        ray += y * y
+        ray = np.multiply(x, x, out=x)  # x and y are ours to overwrite
+        ray += np.multiply(y, y, out=y)
         ray += 1
         np.sqrt(ray, out=ray)
         t -= z
@@ -264,11 +265,13 @@ def _vote_band(volume: SparseTSDF, view: _View, slots, steps, params) -> None:
     `_block_points`."""
     x, y, z, positions = _block_points(volume, steps, view.camera, slots)
     t = _signed_distance(view, x, y, z, positions, volume.truncation)
-    voted = np.flatnonzero(np.abs(t) <= 1)  # most points of a block get no band vote
+    band = np.abs(t) <= 1  # most points of a block get no band vote
+    voted = np.flatnonzero(band)
     t = t.reshape(-1)[voted]
     w = np.minimum(t + 1, 1) if params.weighting == "linear" else np.ones_like(t)
-    rows, cols = np.divmod(voted, z.shape[1])
-    index = slots[rows] * z.shape[1] + cols  # distinct: one vote each
+    # Row r of the chunk is block slots[r]: shift each row's votes there (no division).
+    shift = (slots - np.arange(len(slots))) * z.shape[1]
+    index = voted + np.repeat(shift, np.count_nonzero(band, axis=1))  # distinct: one vote each
     for store, vote in ((volume.weighted_sum, t * w), (volume.weight, w), (volume.band_votes, 1)):
         store.reshape(-1)[index] += vote
 
@@ -281,14 +284,15 @@ def integrate_view(
     slots = _slots_of_keys(volume.block_keys, touched)
     in_ball = _blocks_in_ball(volume.blocks, volume.grid)
     view = _prepare_view(depth, camera)
-    _integrate_band(volume, view, slots[slots >= 0], in_ball, params)
+    with _workers(params) as pool:
+        _integrate_band(volume, view, slots[slots >= 0], in_ball, params, pool)
 
 
-def _integrate_band(volume, view: _View, slots, in_ball: np.ndarray, params) -> None:
+def _integrate_band(volume, view: _View, slots, in_ball: np.ndarray, params, pool) -> None:
     chunks = [
         (part, flag)
         for flag in (True, False)
-        for part in _chunks(slots[in_ball[slots] == flag], params.chunk_blocks)
+        for part in _chunks(slots[in_ball[slots] == flag], params.chunk_blocks, params)
     ]
     steps = _block_steps(view.camera, volume.grid)
 
@@ -296,22 +300,43 @@ def _integrate_band(volume, view: _View, slots, in_ball: np.ndarray, params) -> 
         part, ball = chunk
         _vote_band(volume, view, part, steps if ball else None, params)
 
-    _run(vote, chunks, params)
+    _run(vote, chunks, pool)
 
 
-def _chunks(items: np.ndarray, size: int) -> list[np.ndarray]:
-    return [items[s : s + size] for s in range(0, len(items), size)]
+def _chunks(items: np.ndarray, size: int, params: FusionParams) -> list[np.ndarray]:
+    """items cut into runs of at most `size`, of equal lengths and as many as a multiple of the
+    threads, so that no thread is left working alone at the end of a view."""
+    if len(items) == 0:
+        return []
+    threads = _thread_count(params)
+    count = -(-len(items) // size)
+    return np.array_split(items, min(-(-count // threads) * threads, len(items)))
 
 
-def _run(fn: Callable, chunks: list, params: FusionParams) -> None:
-    """fn over chunks on a few threads; the chunks must write disjoint memory."""
-    threads = max(1, params.threads or os.cpu_count() or 1)
-    if threads == 1 or len(chunks) < 2:
+def _run(fn: Callable, chunks: list, pool: ThreadPoolExecutor | None) -> None:
+    """fn over chunks on the pool's threads (`_workers`); the chunks must write disjoint
+    memory."""
+    if pool is None or len(chunks) < 2:
         for chunk in chunks:
             fn(chunk)
         return
+    list(pool.map(fn, chunks))
+
+
+@contextmanager
+def _workers(params: FusionParams) -> Iterator[ThreadPoolExecutor | None]:
+    """A thread pool (None for one thread) for a whole pass over the views: threads started
+    for each view would cost about a millisecond a view."""
+    threads = _thread_count(params)
+    if threads == 1:
+        yield None
+        return
     with ThreadPoolExecutor(threads) as pool:
-        list(pool.map(fn, chunks))
+        yield pool
+
+
+def _thread_count(params: FusionParams) -> int:
+    return max(1, params.threads or os.cpu_count() or 1)
 
 
 # -- free votes -----------------------------------------------------------------------------
@@ -326,22 +351,26 @@ def count_free_votes(
 ) -> None:
     """Add the free votes of every view to the voxels its band votes say are inside
     (tsdf < 0), in place. Run it once all band votes are in."""
-    chunks = _candidate_chunks(volume, params.chunk_blocks * volume.weight[0].size)
+    chunks = _candidate_chunks(volume, params)
+    with _workers(params) as pool:
+        for depth, camera in zip(depths, cameras, strict=True):
+            _count_view_free_votes(volume, _prepare_view(depth, camera), chunks, pool)
+            if after_view is not None:
+                after_view()
+
+
+def _count_view_free_votes(volume: SparseTSDF, view: _View, chunks, pool) -> None:
     free = volume.free_votes.reshape(-1)
-    for depth, camera in zip(depths, cameras, strict=True):
-        view = _prepare_view(depth, camera)
-        rotation = camera.w2c[:, :3].astype(np.float32)
-        translation = camera.w2c[:, 3].astype(np.float32)
+    rotation = view.camera.w2c[:, :3].astype(np.float32)
+    translation = view.camera.w2c[:, 3].astype(np.float32)
 
-        def vote(chunk, view=view, rotation=rotation, translation=translation) -> None:
-            target, world, positions = chunk
-            x, y, z = _transform(rotation, translation, world)
-            t = _signed_distance(view, x, y, z, positions, volume.truncation)
-            free[target[t > 1]] += 1
+    def vote(chunk) -> None:
+        target, world, positions = chunk
+        x, y, z = _transform(rotation, translation, world)
+        t = _signed_distance(view, x, y, z, positions, volume.truncation)
+        free[target[t > 1]] += 1
 
-        _run(vote, chunks, params)
-        if after_view is not None:
-            after_view()
+    _run(vote, chunks, pool)
 
 
 def _transform(rotation: np.ndarray, translation: np.ndarray, points) -> list[np.ndarray]:
@@ -354,7 +383,7 @@ def _transform(rotation: np.ndarray, translation: np.ndarray, points) -> list[np
     ]
 
 
-def _candidate_chunks(volume: SparseTSDF, size: int) -> list[tuple]:
+def _candidate_chunks(volume: SparseTSDF, params: FusionParams) -> list[tuple]:
     """The voxels free votes are counted for, in chunks: (flat indices [m], world positions
     [3, m] float32, (contracted, world) [m, 3] float64 or None for blocks in the ball)."""
     grid, per_block = volume.grid, volume.weight[0].size
@@ -366,7 +395,9 @@ def _candidate_chunks(volume: SparseTSDF, size: int) -> list[tuple]:
     in_ball = _blocks_in_ball(volume.blocks, grid)[slots]
     chunks = []
     for flag in (True, False):
-        for part in _chunks(np.flatnonzero(in_ball == flag), size):
+        for part in _chunks(
+            np.flatnonzero(in_ball == flag), params.chunk_blocks * per_block, params
+        ):
             positions = None if flag else (contracted[part], world[part])
             chunks.append((candidates[part], world[part].T.astype(np.float32), positions))
     return chunks
@@ -415,13 +446,19 @@ def touched_by_views(
     `progress(done, total)` after each view, total = 3 * views (the whole fusion's count)."""
     _check_inputs(depths, cameras)
     truncation = params.truncation_voxels * grid.voxel
+
+    def view_keys(view) -> np.ndarray:
+        depth, camera = view
+        return block_keys(touched_blocks(np.asarray(depth), camera, grid, truncation), grid)
+
     touched = []
-    for done, (depth, camera) in enumerate(zip(depths, cameras, strict=True), start=1):
-        touched.append(
-            block_keys(touched_blocks(np.asarray(depth), camera, grid, truncation), grid)
-        )
-        if progress is not None:
-            progress(done, 3 * len(cameras))
+    views = zip(depths, cameras, strict=True)
+    with _workers(params) as pool:  # views are independent here
+        per_view = map(view_keys, views) if pool is None else pool.map(view_keys, views)
+        for done, keys in enumerate(per_view, start=1):
+            touched.append(keys)
+            if progress is not None:
+                progress(done, 3 * len(cameras))
     keys = unique_keys(np.concatenate(touched)) if touched else np.zeros(0, np.int64)
     return blocks_of_keys(keys, grid), touched
 
@@ -446,11 +483,13 @@ def fuse_blocks(
     in_ball, keys = _blocks_in_ball(volume.blocks, grid), volume.block_keys
     total = 2 * len(cameras)
     views = zip(depths, cameras, touched, strict=True)
-    for done, (depth, camera, view_keys) in enumerate(views, start=1):
-        slots = _slots_of_keys(keys, np.asarray(view_keys))
-        _integrate_band(volume, _prepare_view(depth, camera), slots[slots >= 0], in_ball, params)
-        if progress is not None:
-            progress(done, total)
+    with _workers(params) as pool:
+        for done, (depth, camera, view_keys) in enumerate(views, start=1):
+            slots = _slots_of_keys(keys, np.asarray(view_keys))
+            view = _prepare_view(depth, camera)
+            _integrate_band(volume, view, slots[slots >= 0], in_ball, params, pool)
+            if progress is not None:
+                progress(done, total)
     counted = iter(range(len(cameras) + 1, total + 1))
     count_free_votes(
         volume,

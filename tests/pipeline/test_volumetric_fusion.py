@@ -262,6 +262,15 @@ def test_fusing_disjoint_block_subsets_and_merging_equals_the_whole_fusion(fused
         merge_volumes([parts[0], parts[0]])
 
 
+def test_the_fusion_does_not_depend_on_threads_or_chunks(fused_sphere):
+    cameras, depths, whole = fused_sphere
+    for threads, chunk_blocks in ((1, 256), (3, 5)):
+        params = FusionParams(threads=threads, chunk_blocks=chunk_blocks)
+        volume = fuse_depth_maps(depths, cameras, UNIT_GRID, params)
+        for name in ("blocks", "weighted_sum", "weight", "band_votes", "free_votes"):
+            assert np.array_equal(getattr(volume, name), getattr(whole, name)), name
+
+
 def test_a_view_that_saw_no_surface_bands_nothing_and_still_carves(fused_sphere):
     cameras, depths, whole = fused_sphere
     assert len(touched_blocks(np.full_like(depths[0], np.inf), cameras[0], UNIT_GRID, 0.1)) == 0
