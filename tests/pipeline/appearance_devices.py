@@ -12,22 +12,15 @@ from pipeline import appearance_fitting as af
 from pipeline import texture_fitting as tf
 from pipeline import vertex_hash_grid as vh
 from pipeline import volume_textures as vt
-from pipeline.config import AppearanceConfig, HashGridConfig
+from pipeline.config import HashGridConfig
 from pipeline.data_parallel import data_mesh
 from pipeline.field_training import grid_spec
 from pipeline.pixel_sharding import SPLIT, parallel_update, replicate
+from tests.pipeline.test_texture_fitting import CONFIG as TEXTURE_CONFIG
 from tests.pipeline.test_texture_fitting import albedo, scene_pixels, sphere_scene
 
-CONFIG = AppearanceConfig(
-    triplane_resolution=32,
-    voxel_resolution=16,
-    steps=200,
-    batch_pixels=2048,
-    lr_init=5e-2,
-    lr_final=5e-3,
-    weight_decay=0.1,
-    log_every=100,
-)
+# The texture tests' settings, with weight decay (every fit's update applies it).
+CONFIG = TEXTURE_CONFIG.model_copy(update={"batch_pixels": 2048, "weight_decay": 0.1})
 
 
 def batches(pixels: af.Pixels, count: int, size: int) -> list[dict]:
