@@ -29,6 +29,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh
 
+from pipeline import data_parallel
 from pipeline.cameras import Camera
 from pipeline.config import AppearanceConfig
 from pipeline.pixel_sharding import (
@@ -36,7 +37,6 @@ from pipeline.pixel_sharding import (
     ShardedPixels,
     batch_mean,
     parallel_fit_step,
-    replicate,
     shard_pixels,
     single_device_mesh,
 )
@@ -198,10 +198,10 @@ def fit_appearance(
     data-parallel over the devices of `mesh` (pixel_sharding.py; default: one device)."""
     mesh = mesh if mesh is not None else single_device_mesh()
     shards = shard_pixels({name: getattr(pixels, name) for name in Pixels.__annotations__}, mesh)
-    params = replicate(jax.tree_util.tree_map(jnp.asarray, initial), mesh)
+    params = data_parallel.replicate(jax.tree_util.tree_map(jnp.asarray, initial), mesh)
     update = vertex_update(config, len(initial["diffuse"]))
     step_fn = parallel_fit_step(update, mesh, config.batch_pixels)
-    state = replicate(init_lazy_adam(params), mesh)
+    state = data_parallel.replicate(init_lazy_adam(params), mesh)
     return run_fit(step_fn, params, state, shards, config, seed, progress)
 
 

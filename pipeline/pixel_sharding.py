@@ -16,6 +16,7 @@ checks that the outputs declared replicated are: the update must reduce with `ba
 (or gather with `all_gather`) before it changes a parameter, which the tests check by
 comparing one device with two on the same batches.
 
+Parameters and optimiser state are placed with `data_parallel.replicate`, as the fields' are.
 `ShardedPixels` is a pytree: `data` {name: [D * S, ...]} split over the mesh by rows, `counts`
 [D] the real rows of each share (the last share is padded to S rows; pad rows are never drawn).
 A step is `shard_map`ped with `in_specs` `(P(), P(), P("data"), P())`: parameters and optimiser
@@ -68,11 +69,6 @@ def shard_pixels(data: dict[str, np.ndarray], mesh: Mesh) -> ShardedPixels:
     counts = np.full(devices, share, np.int32)
     counts[-1] -= pad
     return ShardedPixels({k: place(v) for k, v in data.items()}, jax.device_put(counts, sharding))
-
-
-def replicate(tree, mesh: Mesh):
-    """A pytree placed whole on every device of the mesh."""
-    return jax.device_put(tree, NamedSharding(mesh, REPLICATED))
 
 
 def per_device_batch(batch_pixels: int, mesh: Mesh) -> int:

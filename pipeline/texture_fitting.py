@@ -30,7 +30,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh
 
-from pipeline import appearance_fitting
+from pipeline import appearance_fitting, data_parallel
 from pipeline.appearance_fitting import (
     FitProgress,
     FitResult,
@@ -44,7 +44,6 @@ from pipeline.config import AppearanceConfig
 from pipeline.pixel_sharding import (
     batch_mean,
     parallel_fit_step,
-    replicate,
     shard_pixels,
     single_device_mesh,
 )
@@ -141,5 +140,6 @@ def fit_textures(
     params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), initial)
     tx, update = texture_update(config)
     step_fn = parallel_fit_step(update, mesh, config.batch_pixels)
-    state = replicate(tx.init(params), mesh)
-    return run_fit(step_fn, replicate(params, mesh), state, shards, config, seed, progress)
+    state = data_parallel.replicate(tx.init(params), mesh)
+    params = data_parallel.replicate(params, mesh)
+    return run_fit(step_fn, params, state, shards, config, seed, progress)

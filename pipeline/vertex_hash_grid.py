@@ -34,6 +34,7 @@ import optax
 from jax.sharding import Mesh
 
 from pipeline import appearance_fitting as af
+from pipeline import data_parallel
 from pipeline.config import AppearanceConfig
 from pipeline.contraction import contract
 from pipeline.field_training import grid_spec
@@ -42,7 +43,6 @@ from pipeline.mlp import apply_mlp, init_mlp
 from pipeline.pixel_sharding import (
     batch_mean,
     parallel_fit_step,
-    replicate,
     shard_pixels,
     single_device_mesh,
 )
@@ -192,9 +192,10 @@ def fit_hash_grid(
     params = fit_initial_diffuse(params, points, diffuse, config, spec, seed)
     tx = optimiser(config)
     shards = shard_pixels({name: getattr(pixels, name) for name in af.Pixels.__annotations__}, mesh)
-    state = replicate({"opt": tx.init(params), "positions": points}, mesh)
+    state = data_parallel.replicate({"opt": tx.init(params), "positions": points}, mesh)
     step_fn = parallel_fit_step(hash_update(config, spec, tx), mesh, config.batch_pixels)
-    result = af.run_fit(step_fn, replicate(params, mesh), state, shards, config, seed, progress)
+    params = data_parallel.replicate(params, mesh)
+    result = af.run_fit(step_fn, params, state, shards, config, seed, progress)
     trained = result.params
     result.params = mesh_logits(trained, vertices, spec)
     return result, trained

@@ -13,9 +13,9 @@ from pipeline import texture_fitting as tf
 from pipeline import vertex_hash_grid as vh
 from pipeline import volume_textures as vt
 from pipeline.config import HashGridConfig
-from pipeline.data_parallel import data_mesh
+from pipeline.data_parallel import data_mesh, replicate
 from pipeline.field_training import grid_spec
-from pipeline.pixel_sharding import SPLIT, parallel_update, replicate
+from pipeline.pixel_sharding import SPLIT, parallel_update
 from tests.pipeline.test_texture_fitting import CONFIG as TEXTURE_CONFIG
 from tests.pipeline.test_texture_fitting import albedo, scene_pixels, sphere_scene
 

@@ -17,16 +17,20 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 import ray
 import ray.cloudpickle
 from PIL import Image
 
+from pipeline import vertex_hash_grid
 from pipeline.cameras import Camera, look_at
+from pipeline.checkpoints import from_bytes
 from pipeline.config import resolve
 from pipeline.dataset import load_dataset
 from pipeline.errors import TransientError
+from pipeline.field_training import grid_spec
 from pipeline.gltf_export import decode_glb
 from pipeline.nerf_transforms import write_transforms
 from pipeline.rays import camera_rays
@@ -256,8 +260,12 @@ def test_the_hash_grid_parameterisation_fits_the_same_job(job, tmp_path):
     before = np.load(job_file(job["store"], "appearance/codes.npz"))
     assert {k: codes[k].shape for k in before} == {k: before[k].shape for k in before}
     assert codes["diffuse"].dtype == np.uint8
-    grid = np.load(job_file(store, "appearance/hash_grid.npz"))
-    assert "grid" in grid and "decoder.0.w" in grid
+    spec = grid_spec(config.appearance.hash_grid)
+    template = vertex_hash_grid.init_params(
+        jax.random.PRNGKey(0), spec, config.appearance.hash_hidden, np.zeros((1, 3)), np.zeros(3)
+    )
+    step, grid = from_bytes(template, job_file(store, "appearance/hash_grid.npz").read_bytes())
+    assert step == config.appearance.steps and grid["grid"].shape == template["grid"].shape
 
 
 def test_artifact_layout_and_checksums(job):

@@ -17,7 +17,8 @@ Writes:
   appearance/textures.npz  triplane: uint8 planes [3, P, P, 24], voxels [V, V, V, 24], clear [3]
   appearance/params.npz    the fitted logits (float32), for the unquantised evaluation row
   appearance/hash_grid.npz vertex with appearance.parameterisation=hash_grid: the trained
-                           tables and decoder (pipeline/vertex_hash_grid.py), flattened
+                           tables and decoder (pipeline/vertex_hash_grid.py), in the
+                           checkpoint format (pipeline/checkpoints.py)
   appearance/fit.json      the model and the loss / PSNR history
   appearance/cameras.json  the training cameras (normalised scene coordinates, by photo name):
                            the viewer's "jump to a training camera" list
@@ -43,6 +44,7 @@ from pipeline.appearance_fitting import (
     to_uint8,
     view_pixels,
 )
+from pipeline.checkpoints import to_bytes
 from pipeline.config import ReconstructionConfig
 from pipeline.data_parallel import data_mesh
 from pipeline.spherical_gaussians import near_faces
@@ -115,7 +117,8 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
                 pixels, vertices, diffuse, clear, settings, seed=config.seed, progress=report,
                 mesh=device_mesh,
             )  # fmt: skip
-            store.put_arrays(job_key(job_id, f"{FOLDER}/hash_grid.npz"), **flat_arrays(grid))
+            grid_bytes = to_bytes(grid, settings.steps)  # as field/params.npz: from_bytes reads it
+            store.put_bytes(job_key(job_id, f"{FOLDER}/hash_grid.npz"), grid_bytes)
         else:
             initial = init_params(len(vertices), diffuse, clear, config.seed)
             result = fit_appearance(
@@ -155,12 +158,3 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
 def fitted_model(store: ArtifactStore, job_id: str) -> str:
     """The appearance model the job's appearance stage fitted (`vertex` or `triplane`)."""
     return store.get_json(job_key(job_id, f"{FOLDER}/fit.json")).get("model", "vertex")
-
-
-def flat_arrays(tree) -> dict[str, np.ndarray]:
-    """A pytree's leaves by their path ("decoder.0.w"), for `put_arrays`."""
-    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
-    return {
-        ".".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path): np.asarray(leaf)
-        for path, leaf in leaves
-    }
