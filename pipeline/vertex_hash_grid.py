@@ -15,8 +15,9 @@ model A renders per-vertex codes (`appearance_fitting.loss_fn`), so the exported
 trained ones, up to float rounding between the batch's and the whole mesh's evaluation of the
 same function (which can move a code by one step, rarely: a test bounds it).
 
-Initialisation: the MLP's output bias holds model A's starting lobes (three fixed directions,
-colour 0.01, middling sharpness) and the mean starting diffuse logit; then
+Initialisation: the MLP's output bias holds the starting lobes (model A's colour 0.01 and
+middling sharpness; three fixed directions where model A draws random ones per vertex, which a
+grid cannot hold) and the mean starting diffuse logit; then
 `appearance.hash_init_steps` steps fit the diffuse colour to the field's colour at the vertices
 (squared error of the codes, batches of vertices, nothing rendered). The optimiser is dense
 AdamW (optax) on model A's schedule; data-parallel over a mesh as every appearance fit
@@ -53,7 +54,8 @@ SHAPES = {"diffuse": (3,), "mean": (NEAR_LOBES, 3), "colour": (NEAR_LOBES, 3),
           "sharpness": (NEAR_LOBES,)}  # fmt: skip
 OUTPUTS = sum(int(np.prod(shape)) for shape in SHAPES.values())
 EXPORT_CHUNK = 1 << 17  # vertices per call when evaluating the whole mesh
-# Model A's starting lobes (appearance_fitting.init_params), the same for every vertex here.
+# The starting lobe directions, the same for every vertex (model A's init_params draws random
+# ones per vertex).
 START_MEANS = np.array([[1.0, 1.0, 1.0], [-1.0, 1.0, -1.0], [1.0, -1.0, -1.0]]) / np.sqrt(3.0)
 
 
@@ -79,7 +81,7 @@ def vertex_logits(params: dict, points: jnp.ndarray, spec: HashGridSpec) -> dict
 
 def init_params(key, spec: HashGridSpec, hidden: int, diffuse: np.ndarray, clear) -> dict:
     """Tables, decoder and clear logit; the decoder's output bias starts every vertex at
-    model A's starting lobes and the mean of `diffuse` [V, 3] (the field's vertex colours)."""
+    the starting lobes and the mean of `diffuse` [V, 3] (the field's vertex colours)."""
     k_grid, k_mlp = jax.random.split(key)
     decoder = init_mlp(k_mlp, (feature_dim(spec), hidden, OUTPUTS))
     bias = {
