@@ -33,6 +33,7 @@ from pipeline.errors import TransientError
 from pipeline.field_training import grid_spec
 from pipeline.gltf_export import decode_glb
 from pipeline.nerf_transforms import write_transforms
+from pipeline.rasteriser import rasterise_views
 from pipeline.rays import camera_rays
 from pipeline.reference_renderer import render_views
 from pipeline.scene_normalization import SceneTransform
@@ -222,7 +223,7 @@ def test_the_exported_scene_validates_and_is_scored_on_the_heldout_view(job):
 
 def test_the_export_folder_opens_in_the_viewer(job, chromium_executable):
     """The viewer written beside the scene draws the job's own bake, at a training camera,
-    as the reference renderer does."""
+    as the reference renderer does, wherever a pixel's coverage is decided (below)."""
     asset = decode_glb(job_file(job["store"], "export/scene.glb").read_bytes())
     cameras = asset.extras["cameras"]
     assert len(cameras) == job["result"].figures["field"]["train_views"]
@@ -236,9 +237,31 @@ def test_the_export_folder_opens_in_the_viewer(job, chromium_executable):
         viewer = ViewerPage(b, url)
         viewer.set(camera=camera, aa="off")
         drawn = viewer.render(1)
-    # Measured 34.03 dB on a63c9f0 (35 was the bound before); the cause of the drop is not
-    # found yet (session note): the 40 x 40 view is decided by its silhouette pixels.
-    assert psnr(drawn.astype(np.float32) / 255.0, reference) >= 33.5
+    decided = coverage_is_decided(asset, camera)
+    assert decided.mean() > 0.98
+    drawn = drawn.astype(np.float32) / 255.0
+    # Measured 65-66 dB on the decided pixels of three cameras (34.0-34.6 dB over every pixel,
+    # from one undecided pixel each).
+    assert psnr(drawn[decided], reference[decided]) >= 45.0
+
+
+# GL lets a rasteriser snap vertices to 1/16 of a pixel (its minimum of 4 sub-pixel bits).
+GL_SUBPIXEL = 1.0 / 16.0
+
+
+def coverage_is_decided(asset, camera: Camera) -> np.ndarray:
+    """[H, W] bool: the pixels whose centre is covered, or not, the same way when it moves by
+    GL_SUBPIXEL along either axis. Elsewhere a silhouette edge passes within snapping distance
+    of the centre, and a GPU may decide the pixel either way: at 40 x 40 one such pixel (measured:
+    an edge 0.006 px from the centre) costs the whole image about 1 dB of PSNR."""
+    shifts = [(0, 0), (1, 0), (-1, 0), (0, 1), (0, -1)]
+    shifted = [
+        replace(camera, cx=camera.cx + du * GL_SUBPIXEL, cy=camera.cy + dv * GL_SUBPIXEL)
+        for du, dv in shifts
+    ]
+    rasters = rasterise_views(asset.vertices, asset.faces.astype(np.int32), shifted)
+    covered = [raster.covered for raster in rasters]
+    return np.all([c == covered[0] for c in covered], axis=0)
 
 
 def test_the_hash_grid_parameterisation_fits_the_same_job(job, tmp_path):
