@@ -16,6 +16,7 @@ from services.cli import (
     client,
     config_cmd,
     demo,
+    geometry,
     keys,
     poses,
     reconstruct,
@@ -26,7 +27,19 @@ from services.cli import (
 from services.cli.console import error
 from workers import compile_cache, huge_pages
 
-COMMANDS = (sample, poses, reconstruct, demo, view, config_cmd, bench, serve, keys, client)
+COMMANDS = (
+    sample,
+    poses,
+    reconstruct,
+    demo,
+    view,
+    geometry,
+    config_cmd,
+    bench,
+    serve,
+    keys,
+    client,
+)
 
 DESCRIPTION = """\
 Kiln turns a set of photos into a real-time renderable 3D scene (BakedSDF or Binary Opacity
