@@ -243,6 +243,11 @@ class MeshConfig(StrictModel):
         2.0, ge=1.0, description="bound on |grad f| that decides which (sub-)blocks to skip"
     )
     iso_level: float = Field(0.001, description="the SDF's iso-value for marching cubes")
+    visibility_mask: bool = Field(
+        True,
+        description="mesh only the cells training rays see (BakedSDF); false: every cell of the "
+        "evaluated blocks, the ablation that keeps hidden surfaces and floaters",
+    )
     visibility_threshold: float = Field(
         0.005,
         gt=0.0,

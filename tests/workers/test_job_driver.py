@@ -45,6 +45,7 @@ from workers.headless_chromium import Chromium
 from workers.job_driver import run_job, upload_source
 from workers.stage_graph import METHODS
 from workers.stages import appearance, field
+from workers.stages import mesh as mesh_stage
 from workers.stages.base import Stage
 from workers.stages.evaluate import ROWS as EVALUATION_ROWS
 from workers.viewer_driver import ViewerPage, serve_folder
@@ -188,6 +189,25 @@ def test_the_baked_mesh_is_the_photographed_sphere(job):
     assert figures["grid"]["points_share_of_dense"] < 0.5  # block-sparse
     assert figures["mesh"]["faces"] == len(faces)
     assert figures["mesh"]["seen_cells"] <= figures["mesh"]["cells_after_growing"]
+
+
+def test_without_the_visibility_mask_every_evaluated_cell_is_meshed(job, tmp_path):
+    """`mesh.visibility_mask=false` (the ablation) reruns the mesh stage on a copy of the
+    finished job: it meshes every cell of the evaluated blocks, so its surface holds the masked
+    one (the same marching cubes, vertex for vertex) and more cells."""
+    store = DirectoryStore(tmp_path / "store")
+    shutil.copytree(job["store"].root / "jobs", store.root / "jobs")
+    config = job["config"].model_copy(deep=True)
+    config = config.model_copy(
+        update={"mesh": config.mesh.model_copy(update={"visibility_mask": False})}
+    )
+    figures = mesh_stage.run(store, JOB, config, lambda fraction, message: None)
+    masked = job["result"].figures["mesh"]
+    assert figures["seen_cells"] > masked["seen_cells"] and figures["faces"] >= masked["faces"]
+    with np.load(job_file(job["store"], "mesh/mesh.npz")) as before:
+        with np.load(job_file(store, "mesh/mesh.npz")) as after:
+            kept = {tuple(v) for v in after["vertices"].tolist()}
+            assert all(tuple(v) in kept for v in before["vertices"].tolist())
 
 
 def test_the_simplified_mesh_is_decimated_culled_and_ordered(job):

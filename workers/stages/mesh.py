@@ -1,6 +1,7 @@
 """The mesh stage (BakedSDF): `grid/` -> `mesh/`.
 
-Marching cubes at the iso-value on the seen cells of every evaluated block, then region growing
+Marching cubes at the iso-value on the seen cells of every evaluated block (every cell, with
+`mesh.visibility_mask=false`: the ablation), then region growing
 (pipeline/region_growing.py) to close the holes the visibility mask leaves, each iteration
 re-meshing only the blocks whose mask grew (Ray tasks, workers/sdf_baking.StoreMesher). The
 blocks' meshes are welded (pipeline/block_marching_cubes.py) and mapped back to the scene's
@@ -21,7 +22,7 @@ from pipeline.block_grid import BlockGrid
 from pipeline.block_marching_cubes import weld_blocks
 from pipeline.config import ReconstructionConfig
 from pipeline.contraction import uncontract
-from pipeline.region_growing import cells_to_masks, grow_regions
+from pipeline.region_growing import cell_shape, cells_to_masks, grow_regions
 from workers.artifact_store import ArtifactStore
 from workers.mesh_artifacts import put_mesh
 from workers.sdf_baking import StoreMesher, parse_block_name
@@ -43,9 +44,13 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
         cells = np.load(f)
     mesher = StoreMesher(grid, store.url, index, description["level"])
     iterations = config.mesh.region_growing_iterations
-    progress(0.0, f"marching cubes on {len(cells):,} seen cells")
+    if config.mesh.visibility_mask:
+        masks = cells_to_masks(cells, grid)
+    else:  # the ablation: every cell of every block the grid stage evaluated
+        masks = {block: np.ones(cell_shape(grid, block), bool) for block in index}
+    progress(0.0, f"marching cubes on {sum(int(m.sum()) for m in masks.values()):,} cells")
     meshes, masks, growth = grow_regions(
-        cells_to_masks(cells, grid),
+        masks,
         mesher,
         grid,
         iterations,
