@@ -12,8 +12,8 @@ scored, and the share of those outside is reported as `background_faces`. Then:
 - accuracy: mean distance from points on the scored faces to the true surface;
   completeness: mean distance from points on the true surface to the reconstruction;
   Chamfer: their mean. All three as fractions of `diagonal`.
-- thin recall: the share of points on the true thin faces within `tolerance` of the
-  reconstruction (the issues' "within 2 voxels").
+- thin recall: the share of points on the true thin faces within `tolerance` of the scored
+  faces (the issues' "within 2 voxels").
 - floaters: the share of scored faces whose centroid is farther than `FLOATER_DISTANCE` of the
   diagonal from the true surface.
 Points are drawn uniformly by area with one seed, and distances are exact
@@ -107,11 +107,14 @@ def thin_recall(
     seed: int = 0,
 ) -> float:
     """The share of `points` samples on the true thin faces within `tolerance` (scene units)
-    of the reconstruction."""
+    of the reconstruction's faces in the box. (The far background's faces are huge, which
+    would make every exact distance query visit most of them.)"""
     if not len(truth.thin_faces):
         raise ValueError("the true surface has no thin faces to recall")
     on_thin = sample_surface(truth.vertices, truth.faces[truth.thin_faces], points, seed)
-    return float(np.mean(point_to_mesh(on_thin, vertices, faces) <= tolerance))
+    scored = faces[faces_in_box(vertices, faces, truth.box)]
+    distance = point_to_mesh(on_thin, vertices, scored, upper_bound=2 * tolerance)
+    return float(np.mean(distance <= tolerance))
 
 
 def floaters(
@@ -124,9 +127,11 @@ def floaters(
     scored = faces[inside]
     if len(scored) > sampled:
         scored = scored[np.random.default_rng(seed).choice(len(scored), sampled, replace=False)]
-    distance = point_to_mesh(vertices[scored].mean(axis=1), truth.vertices, truth.faces)
+    far = FLOATER_DISTANCE * truth.diagonal
+    centroids = vertices[scored].mean(axis=1)
+    distance = point_to_mesh(centroids, truth.vertices, truth.faces, upper_bound=2 * far)
     return {
-        "floater_faces": float(np.mean(distance > FLOATER_DISTANCE * truth.diagonal)),
+        "floater_faces": float(np.mean(distance > far)),
         "faces_in_box": int(inside.sum()),
         "background_faces": float(1.0 - inside.mean()),
     }

@@ -100,23 +100,31 @@ def sample_surface(
     return a + u * (b - a) + v * (c - a)
 
 
-def point_to_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def point_to_mesh(
+    points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, upper_bound: float = np.inf
+) -> np.ndarray:
     """[N] float64 exact distance from each of `points` [N, 3] to the mesh's surface (the
-    closest point of any of its faces), in the mesh's units."""
+    closest point of any of its faces), in the mesh's units, or `upper_bound` where it is
+    larger. A finite bound keeps points far from the mesh cheap: they visit only the proxies
+    within the bound (a recall within a tolerance needs no more)."""
     points = _check_points(points)
     vertices, faces = _check_mesh(vertices, faces)
+    if not upper_bound > 0:
+        raise ValueError(f"upper_bound must be positive, got {upper_bound!r}")
     distance = np.empty(len(points))
     if len(points):
         # a k-d tree's leaf order is spatially coherent: successive queries then share cache
         order = cKDTree(points).indices
-        distance[order] = _distances(_build_index(vertices, faces), points[order])
+        index = _build_index(vertices, faces)
+        distance[order] = _distances(index, points[order], float(upper_bound))
     return distance
 
 
-def _distances(index: _ProxyIndex, points: np.ndarray) -> np.ndarray:
-    """[N] exact distance from each of `points` [N, 3] to the indexed mesh: every point visits
-    its nearest proxies, and those left unsettled then every proxy within their reach."""
-    best = np.full(len(points), np.inf)
+def _distances(index: _ProxyIndex, points: np.ndarray, upper_bound: float) -> np.ndarray:
+    """[N] exact distance from each of `points` [N, 3] to the indexed mesh, at most
+    `upper_bound`: every point visits its nearest proxies, and those left unsettled then every
+    proxy within their reach (no farther than the bound)."""
+    best = np.full(len(points), upper_bound)
     k = np.full(len(points), min(_FIRST_K, len(index.owner)))
     todo = np.arange(len(points))
     while todo.size:

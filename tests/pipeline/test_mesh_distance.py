@@ -167,6 +167,24 @@ def test_point_to_mesh_matches_brute_force_on_a_jittered_sphere():
     )
 
 
+def test_an_upper_bound_clips_the_distance_and_nothing_else():
+    """Against brute force on the mixed soup (subdivided proxies), at bounds below, across and
+    above the points' distances."""
+    rng = np.random.default_rng(8)
+    vertices, faces = _mixed_soup(rng)
+    points = np.concatenate([rng.uniform(-2.0, 2.0, (300, 3)), 20.0 * rng.normal(size=(20, 3))])
+    exact = _brute_force_distance(points, vertices, faces)
+    for bound in (0.01, 0.1, float(np.median(exact)), 100.0):
+        np.testing.assert_allclose(
+            point_to_mesh(points, vertices, faces, upper_bound=bound),
+            np.minimum(exact, bound),
+            rtol=1e-12,
+            atol=1e-12,
+        )
+    with pytest.raises(ValueError, match="upper_bound"):
+        point_to_mesh(points, vertices, faces, upper_bound=0.0)
+
+
 def test_point_to_mesh_is_zero_on_the_surface():
     rng = np.random.default_rng(5)
     vertices, faces = _jittered_sphere(rng)
