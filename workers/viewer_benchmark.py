@@ -50,7 +50,7 @@ def benchmark_viewer(
             f"bog_sample_{subdivisions}x": _sample_textured_scene(subdivisions),
         }
         for path in scenes or []:
-            cases[Path(path).name.split(".")[0]] = Path(path).read_bytes()
+            cases[_case_name(Path(path), cases)] = Path(path).read_bytes()
         with Chromium(width, height) as browser:
             for case, data in cases.items():
                 folder = write_export_folder(Path(tmp) / case, _gzipped(data))
@@ -97,6 +97,19 @@ def _sample_scene(subdivisions: int) -> bytes:
 def _sample_textured_scene(subdivisions: int) -> bytes:
     asset = sample_textured_asset(subdivisions=subdivisions, views=1, width=1280, height=720)
     return encode_glb(asset)
+
+
+def _case_name(path: Path, taken) -> str:
+    """A scene file's row name: its stem, or the job's id for a job's `export/scene.glb[.gz]`,
+    made unique among `taken`."""
+    name = path.name.split(".")[0]
+    if name == "scene" and path.parent.name == "export" and path.parent.parent.name:
+        name = path.parent.parent.name
+    unique, count = name, 1
+    while unique in taken:
+        count += 1
+        unique = f"{name}_{count}"
+    return unique
 
 
 def _gzipped(data: bytes) -> bytes:
