@@ -90,20 +90,25 @@ def read_reference_cameras(path: Path) -> dict[str, Camera]:
     return {Path(name).stem: camera for name, camera in pairs}
 
 
-def compare_to_reference(estimated: dict[str, Camera], reference: dict[str, Camera]) -> dict:
-    """Errors of the estimated cameras that have a reference (matched by image stem).
-
-    Centre errors are also given relative to the mean distance of the reference cameras from
-    their focus point (the orbit radius of an orbit capture).
-    """
+def matched_pose_errors(estimated: dict[str, Camera], reference: dict[str, Camera]) -> PoseErrors:
+    """`pose_errors` of the estimated cameras that have a reference (matched by image stem)."""
     common = sorted(set(estimated) & set(reference))
     if len(common) < 3:
         raise InputError(
             f"only {len(common)} estimated photos have a ground-truth camera; "
             "the ground truth must name the same photos"
         )
-    truth = [reference[name] for name in common]
-    errors = pose_errors([estimated[name] for name in common], truth)
+    return pose_errors([estimated[n] for n in common], [reference[n] for n in common])
+
+
+def compare_to_reference(estimated: dict[str, Camera], reference: dict[str, Camera]) -> dict:
+    """Errors of the estimated cameras that have a reference (matched by image stem).
+
+    Centre errors are also given relative to the mean distance of the reference cameras from
+    their focus point (the orbit radius of an orbit capture).
+    """
+    errors = matched_pose_errors(estimated, reference)
+    truth = [reference[name] for name in sorted(set(estimated) & set(reference))]
     focus = focus_point(truth)
     mean_distance = float(np.mean([np.linalg.norm(c.centre - focus) for c in truth]))
     return {**errors.summary(mean_distance), "mean_camera_distance": mean_distance}

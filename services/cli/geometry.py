@@ -18,7 +18,7 @@ import numpy as np
 
 from pipeline.errors import InputError
 from pipeline.geometry_metrics import read_sample_truth, score_geometry
-from pipeline.pose_alignment import read_reference_cameras, umeyama
+from pipeline.pose_alignment import matched_pose_errors, read_reference_cameras
 from pipeline.scene_normalization import SceneTransform
 from services.cli.console import key_value_table, out_console
 
@@ -105,11 +105,4 @@ def align_to_truth(job: Path, truth: Path):
         return None
     estimated = read_reference_cameras(job / "poses" / "sparse")
     reference = read_reference_cameras(truth / "transforms.json")
-    common = sorted(set(estimated) & set(reference))
-    if len(common) < 3:
-        raise InputError(
-            f"only {len(common)} of the job's photos are named in {truth / 'transforms.json'}; "
-            "the truth must be the folder the job's photos came from"
-        )
-    centres = [np.array([cams[n].centre for n in common]) for cams in (estimated, reference)]
-    return umeyama(*centres)
+    return matched_pose_errors(estimated, reference).alignment
