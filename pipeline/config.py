@@ -143,6 +143,15 @@ class FieldConfig(TrainingConfig):
         "what lets an unbounded scene's field find the ground outside its starting ball",
     )
     point_samples: int = Field(1024, ge=1, description="SfM points per step for the point loss")
+    point_shape_grid: int = Field(
+        128,
+        ge=0,
+        description="unbounded scenes: > 0 starts the field as the SfM points' neighbourhood "
+        "(sampled on a grid of this many points per axis) instead of the ball; 0: the ball",
+    )
+    point_shape_radius: float = Field(
+        0.03, gt=0, description="the starting shape's distance from the points, contracted units"
+    )
     processes: int = Field(
         1,
         ge=1,
@@ -498,6 +507,8 @@ PRESETS: dict[str, dict[str, Any]] = {
             "grid": {"log2_table_size": 21, "max_resolution": 8192},
             "intervals": 64,
         },
+        # BakedSDF starts from a sphere; Kiln's start from the SfM points is for short budgets.
+        "field": {"point_shape_grid": 0},
         "mesh": {"resolution": 2048},
         "fusion": {"resolution": 8192},
         "appearance": {

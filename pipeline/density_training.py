@@ -58,7 +58,7 @@ class DensityModel:
     config: ProposalConfig
     subrays: int = 1
 
-    def init_params(self, key) -> dict:
+    def init_params(self, key, frozen=None) -> dict:
         return init_density_params(key, self.specs)
 
     def loss(self, params, frozen, batch: RayBatch, key, progress):

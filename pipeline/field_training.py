@@ -53,7 +53,9 @@ class FieldModel(Protocol):
     def specs(self) -> Any:
         """The static specs a trained field is rebuilt from (kept in `TrainResult`)."""
 
-    def init_params(self, key) -> dict: ...
+    def init_params(self, key, frozen: dict) -> dict:
+        """Starting parameters; `frozen` is the state's fixed inputs (the SfM points), which a
+        starting shape may be drawn from."""
 
     def loss(self, params, frozen, batch: RayBatch, key, progress) -> tuple[jax.Array, dict]:
         """Scalar loss and a dict of its parts, "mse" (of the pixel colours) among them."""
@@ -118,7 +120,7 @@ def make_optimizer(config: TrainingConfig) -> optax.GradientTransformation:
 
 
 def init_state(model: FieldModel, key, optimizer, frozen=None) -> dict:
-    params = model.init_params(key)
+    params = model.init_params(key, frozen or {})
     return {
         "params": params,
         # A copy: the step donates the state's buffers, which must not be the caller's arrays.

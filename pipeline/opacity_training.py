@@ -52,7 +52,7 @@ class OpacityModel:
     config: OpacityFieldConfig
     subrays: int = 16
 
-    def init_params(self, key) -> dict:
+    def init_params(self, key, frozen=None) -> dict:
         return init_opacity_field(key, self.specs.field)
 
     def loss(self, params, frozen, batch: RayBatch, key, progress):

@@ -34,6 +34,7 @@ from pipeline.hash_encoding import (
     init_hash_tables,
 )
 from pipeline.mlp import Params, apply_mlp, init_mlp
+from pipeline.point_shape import distance_grid, sample_grid
 from pipeline.spherical_harmonics import sh_encode
 
 
@@ -47,6 +48,9 @@ class SdfFieldSpec:
     bottleneck: int = 15
     sphere_radius: float = 0.5
     shell_radius: float | None = None  # unbounded scenes: also start with a dome at this |z|
+    # > 0: the starting shape (in place of the ball) is read from a grid of this many points
+    # per axis, params["shape"], not trained: the sparse points' neighbourhood (point_shape.py)
+    shape_grid: int = 0
     colour: bool = True
     colour_hidden: int = 64
     sh_degree: int = 4
@@ -58,6 +62,10 @@ def init_sdf_field(key, spec: SdfFieldSpec) -> dict:
     out = 1 + (spec.bottleneck if spec.colour else 0)
     sizes = (feature_dim(spec.grid), *([spec.hidden] * spec.depth), out)
     params = {"grid": init_hash_tables(k_grid, spec.grid), "sdf": init_sdf_mlp(k_sdf, sizes)}
+    if spec.shape_grid:  # the ball, until `with_point_shape` puts the points' shape in
+        params["shape"] = jnp.asarray(
+            distance_grid(None, spec.shape_grid, 0.0, spec.sphere_radius)
+        )
     if spec.colour:
         directional = spec.sh_degree**2 + 1  # reflected direction's SH, and n . d
         params["diffuse"] = init_mlp(k_diff, (spec.bottleneck, spec.colour_hidden, 3))
@@ -92,15 +100,19 @@ def sdf_and_features(params: dict, spec: SdfFieldSpec, z: jnp.ndarray):
     """f [...] and the geometry feature [..., bottleneck] (empty for a proposal field)."""
     # The hash grid clamps to [0, 1]^3 itself (per axis, gradient 0 along a clamped axis).
     out = apply_sdf_mlp(params["sdf"], encode(params["grid"], (z + 2.0) / 4.0, spec.grid))
-    return _initial_sdf(z, spec) + out[..., 0], out[..., 1:]
+    return _initial_sdf(z, spec, params) + out[..., 0], out[..., 1:]
 
 
-def _initial_sdf(z: jnp.ndarray, spec: SdfFieldSpec) -> jnp.ndarray:
-    """The field's starting shape: a ball of `sphere_radius`, and for unbounded scenes the
-    union with everything beyond `shell_radius` (a dome in contracted space standing for the
-    far background, which then has a surface to learn from). Both are exact distances."""
+def _initial_sdf(z: jnp.ndarray, spec: SdfFieldSpec, params: dict) -> jnp.ndarray:
+    """The field's starting shape: a ball of `sphere_radius` (or, with `shape_grid`, the
+    shape in params["shape"], held fixed), and for unbounded scenes the union with everything
+    beyond `shell_radius` (a dome in contracted space standing for the far background, which
+    then has a surface to learn from). The ball and the dome are exact distances."""
     radius = jnp.sqrt(jnp.sum(z * z, axis=-1) + 1e-12)
-    ball = radius - spec.sphere_radius
+    if spec.shape_grid:
+        ball = sample_grid(jax.lax.stop_gradient(params["shape"]), z)
+    else:
+        ball = radius - spec.sphere_radius
     if spec.shell_radius is None:
         return ball
     return jnp.minimum(ball, spec.shell_radius - radius)
@@ -119,8 +131,8 @@ def sdf_with_gradient(params: dict, spec: SdfFieldSpec, z: jnp.ndarray):
     (d_encoded,) = mlp_vjp(jnp.zeros_like(out).at[..., 0].set(1.0))
     # The grid input is (z + 2) / 4, hence the 1/4; the Jacobian is 0 along clamped axes.
     grid_grad = 0.25 * jnp.einsum("...k,...ki->...i", d_encoded, jacobian)
-    init_grad = jax.grad(lambda zz: jnp.sum(_initial_sdf(zz, spec)))(z)
-    return _initial_sdf(z, spec) + out[..., 0], out[..., 1:], init_grad + grid_grad
+    init_grad = jax.grad(lambda zz: jnp.sum(_initial_sdf(zz, spec, params)))(z)
+    return _initial_sdf(z, spec, params) + out[..., 0], out[..., 1:], init_grad + grid_grad
 
 
 def laplace_density(f: jnp.ndarray, beta) -> jnp.ndarray:

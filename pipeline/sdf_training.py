@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pipeline import field_training, stepfun
+from pipeline import field_training, point_shape, stepfun
 from pipeline.cameras import Camera
 from pipeline.checkpoints import CheckpointSink
 from pipeline.config import FieldConfig
@@ -68,6 +68,7 @@ def build_specs(config: FieldConfig, background: tuple[float, float, float] | No
     """Static specs of the field, its proposal levels and the sampling."""
     # A masked scene (a background colour) is one object; an unbounded one also has a far dome.
     shell = None if background is not None else config.init_shell_radius
+    shape_grid = 0 if background is not None else config.point_shape_grid
     main = SdfFieldSpec(
         grid_spec(config.grid),
         config.hidden,
@@ -75,6 +76,7 @@ def build_specs(config: FieldConfig, background: tuple[float, float, float] | No
         config.bottleneck,
         sphere_radius=config.init_radius,
         shell_radius=shell,
+        shape_grid=shape_grid,
     )
     proposal = SdfFieldSpec(
         grid_spec(config.proposal_grid),
@@ -83,6 +85,7 @@ def build_specs(config: FieldConfig, background: tuple[float, float, float] | No
         colour=False,
         sphere_radius=config.init_radius,
         shell_radius=shell,
+        shape_grid=shape_grid,
     )
     render = RenderSpec(
         config.near, config.far, tuple(config.proposal_samples), config.final_samples, background
@@ -96,6 +99,27 @@ def init_params(key, specs: FieldSpecs) -> dict:
         "field": init_sdf_field(keys[0], specs.field),
         "proposals": [init_sdf_field(k, s) for k, s in zip(keys[1:], specs.proposals, strict=True)],
     }
+
+
+def with_shape(params: dict, frozen: dict) -> dict:
+    """`params` with `frozen["shape"]` as every level's starting shape (unchanged when
+    `frozen` has none, as for params that carry their own)."""
+    if "shape" not in frozen:
+        return params
+    shape = frozen["shape"]
+    return {
+        "field": {**params["field"], "shape": shape},
+        "proposals": [{**level, "shape": shape} for level in params["proposals"]],
+    }
+
+
+def without_shape(params: dict) -> dict:
+    """`params` less the levels' starting shapes: what the optimiser trains."""
+
+    def strip(level: dict) -> dict:
+        return {k: v for k, v in level.items() if k != "shape"}
+
+    return {"field": strip(params["field"]), "proposals": [strip(p) for p in params["proposals"]]}
 
 
 def betas_at(config: FieldConfig, progress) -> tuple:
@@ -152,16 +176,19 @@ class SdfModel:
     config: FieldConfig
     subrays: int = 1
 
-    def init_params(self, key) -> dict:
-        return init_params(key, self.specs)
+    def init_params(self, key, frozen=None) -> dict:
+        # The starting shape is not trained: it travels in `frozen` (`frozen_inputs`).
+        return without_shape(init_params(key, self.specs))
 
     def loss(self, params, frozen, batch: RayBatch, key, progress):
-        # BakedSDF trains its proposal levels jointly; `frozen` holds only the SfM points.
+        # BakedSDF trains its proposal levels jointly; `frozen` holds the SfM points and the
+        # starting shape.
         points = frozen.get("points")
+        params = with_shape(params, frozen)
         return loss_fn(params, self.specs, self.config, batch, key, progress, points)
 
     def render(self, params, frozen, origins, dirs) -> dict:
-        del frozen
+        params = with_shape(params, frozen)
         out = render_rays(params, self.specs, origins, dirs, betas_at(self.config, 1.0))
         return {k: out[k] for k in ("rgb", "depth", "acc", "normal")}
 
@@ -194,9 +221,10 @@ def train_sdf_field(
     """Train on `pixels` for `config.steps` steps (field_training.train_field), resuming from
     `checkpoints` if it has one; `stop_after` and `mesh` as there. `points` [P, 3]: sparse
     surface points in normalised coordinates (the poses stage's), for the point loss."""
-    frozen = sparse_points(points, config)
-    return field_training.train_field(
-        SdfModel(build_specs(config, background), config),
+    specs = build_specs(config, background)
+    frozen = frozen_inputs(points, config, specs)
+    result = field_training.train_field(
+        SdfModel(specs, config),
         pixels,
         config,
         frozen=frozen,
@@ -206,13 +234,28 @@ def train_sdf_field(
         stop_after=stop_after,
         mesh=mesh,
     )
+    # The saved field carries its starting shape, so every later stage evaluates the same f.
+    result.params = with_shape(result.params, frozen)
+    return result
 
 
-def sparse_points(points: np.ndarray | None, config: FieldConfig) -> dict:
-    """The `frozen` entry the loss reads its SfM points from: {} without points or weight."""
-    if points is None or len(points) == 0 or config.point_weight <= 0:
-        return {}
-    return {"points": jnp.asarray(points, jnp.float32)}
+def frozen_inputs(points: np.ndarray | None, config: FieldConfig, specs: FieldSpecs) -> dict:
+    """The training state's fixed part: the SfM points the point loss reads (unless there
+    are none or its weight is 0), and with `shape_grid` the starting shape drawn from the
+    points (point_shape.distance_grid; the ball when there are none)."""
+    frozen = {}
+    has_points = points is not None and len(points) > 0
+    if has_points and config.point_weight > 0:
+        frozen["points"] = jnp.asarray(points, jnp.float32)
+    if specs.field.shape_grid:
+        shape = point_shape.distance_grid(
+            points if has_points else None,
+            specs.field.shape_grid,
+            config.point_shape_radius,
+            config.init_radius,
+        )
+        frozen["shape"] = jnp.asarray(shape)
+    return frozen
 
 
 def render_image(params, specs: FieldSpecs, config: FieldConfig, camera: Camera) -> dict:
