@@ -147,7 +147,8 @@ class FieldConfig(TrainingConfig):
         128,
         ge=0,
         description="unbounded scenes: > 0 starts the field as the SfM points' neighbourhood "
-        "(sampled on a grid of this many points per axis) instead of the ball; 0: the ball",
+        "inside the unit ball (sampled on a grid of this many points per axis) instead of the "
+        "ball; 0: the ball",
     )
     point_shape_radius: float = Field(
         0.03, gt=0, description="the starting shape's distance from the points, contracted units"

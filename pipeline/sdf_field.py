@@ -63,9 +63,7 @@ def init_sdf_field(key, spec: SdfFieldSpec) -> dict:
     sizes = (feature_dim(spec.grid), *([spec.hidden] * spec.depth), out)
     params = {"grid": init_hash_tables(k_grid, spec.grid), "sdf": init_sdf_mlp(k_sdf, sizes)}
     if spec.shape_grid:  # the ball, until `with_point_shape` puts the points' shape in
-        params["shape"] = jnp.asarray(
-            distance_grid(None, spec.shape_grid, 0.0, spec.sphere_radius)
-        )
+        params["shape"] = jnp.asarray(distance_grid(None, spec.shape_grid, 0.0, spec.sphere_radius))
     if spec.colour:
         directional = spec.sh_degree**2 + 1  # reflected direction's SH, and n . d
         params["diffuse"] = init_mlp(k_diff, (spec.bottleneck, spec.colour_hidden, 3))

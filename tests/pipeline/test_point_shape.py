@@ -8,7 +8,7 @@ from scipy.spatial.distance import cdist
 from pipeline.checkpoints import from_bytes, to_bytes
 from pipeline.config import preset
 from pipeline.contraction import contract
-from pipeline.point_shape import CAP, distance_grid, grid_points, sample_grid
+from pipeline.point_shape import BLEND, CAP, distance_grid, grid_points, sample_grid
 from pipeline.ray_batches import pixel_set
 from pipeline.sdf_field import sdf_and_features
 from pipeline.sdf_training import build_specs, frozen_inputs, init_params, train_sdf_field
@@ -20,7 +20,12 @@ def test_the_distance_grid_equals_brute_force():
     points = rng.normal(0.0, 1.2, (60, 3))  # some beyond the unit ball: contracted first
     grid = distance_grid(points, 12, 0.05, ball_radius=0.5)
     z = grid_points(12).reshape(-1, 3)
-    brute = np.minimum(cdist(z, contract(points, np)).min(axis=1), CAP) - 0.05
+    shape = np.minimum(cdist(z, contract(points, np)).min(axis=1), CAP) - 0.05
+    ball = np.linalg.norm(z, axis=1) - 0.5
+    inner, outer = BLEND  # the points' shape inside, the ball outside, linear between
+    weight = np.clip((np.linalg.norm(z, axis=1) - inner) / (outer - inner), 0.0, 1.0)
+    brute = (1.0 - weight) * shape + weight * ball
+    assert 0 < np.mean(weight == 0) < 1 and 0 < np.mean(weight == 1) < 1  # both parts tested
     np.testing.assert_allclose(grid.reshape(-1), brute, atol=1e-5)
     # Without points the grid is the ball.
     ball = distance_grid(None, 12, 0.05, ball_radius=0.5).reshape(-1)
