@@ -191,6 +191,12 @@ class ProposalConfig(TrainingConfig):
         description="Zip-NeRF's proposal-loss box half-widths in s, one per proposal level",
     )
     interlevel_weight: float = Field(1.0, ge=0)
+    distortion_weight: float = Field(
+        0.01, ge=0, description="mip-NeRF 360's distortion loss on the final weights (in s)"
+    )
+    grid_decay: float = Field(
+        0.1, ge=0, description="Zip-NeRF's normalised weight decay of the hash tables"
+    )
 
     @model_validator(mode="after")
     def _radii_agree(self) -> ProposalConfig:

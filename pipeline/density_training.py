@@ -6,8 +6,11 @@ the final bins, must cover the final weights; stepfun.antialiased_interlevel_los
 on the final histogram). The proposal levels are what BOG keeps: opacity_rendering.py samples
 its voxels inside the intervals they hand over.
 
-Not Zip-NeRF in full: no multisampled (spiral) anti-aliased hash features, no distortion loss;
-the proposal sampling, annealing, blurred interlevel loss and hash-grid density are its.
+Zip-NeRF's two regularisers against floaters are options: mip-NeRF 360's distortion loss on the
+final weights (`distortion_weight`, in s) and the normalised weight decay of the hash tables
+(`grid_decay` * sum over levels of the mean squared table entry, `grid_decay_loss`).
+Not Zip-NeRF in full: no multisampled (spiral) anti-aliased hash features; the proposal
+sampling, annealing, blurred interlevel loss and hash-grid density are its.
 """
 
 from __future__ import annotations
@@ -23,7 +26,9 @@ from pipeline.checkpoints import CheckpointSink
 from pipeline.config import ProposalConfig
 from pipeline.density_field import DensityFieldSpec, init_density_field
 from pipeline.density_rendering import DensitySpecs, render_density_rays
+from pipeline.distortion_loss import distortion_loss
 from pipeline.field_training import TrainProgress, TrainResult, grid_spec
+from pipeline.hash_encoding import HashGridSpec
 from pipeline.proposal_sampling import proposal_anneal
 from pipeline.ray_batches import PixelSet, RayBatch
 from pipeline.sdf_rendering import RenderSpec
@@ -70,8 +75,24 @@ class DensityModel:
         interlevel = stepfun.antialiased_interlevel_loss(
             out["s_final"], out["w_final"], out["s_props"], out["w_props"], self.config.blur_radii
         )
-        loss = mse + self.config.interlevel_weight * interlevel
-        return loss, {"mse": mse, "interlevel": interlevel}
+        distortion = jnp.mean(distortion_loss(out["s_final"], out["w_final"]))
+        decay = grid_decay_loss(params["field"]["grid"], self.specs.field.grid) + sum(
+            grid_decay_loss(level["grid"], spec.grid)
+            for level, spec in zip(params["proposals"], self.specs.proposals, strict=True)
+        )
+        config = self.config
+        loss = (
+            mse
+            + config.interlevel_weight * interlevel
+            + config.distortion_weight * distortion
+            + config.grid_decay * decay
+        )
+        return loss, {
+            "mse": mse,
+            "interlevel": interlevel,
+            "distortion": distortion,
+            "grid_decay": decay,
+        }
 
     def render(self, params, frozen, origins, dirs) -> dict:
         del frozen
@@ -80,6 +101,16 @@ class DensityModel:
 
     def schedule(self, progress) -> dict:
         return {"anneal": proposal_anneal(progress)}
+
+
+def grid_decay_loss(tables, spec: HashGridSpec):
+    """Zip-NeRF's normalised weight decay: the sum over levels of each level's mean squared
+    entry, so a small coarse level weighs as much as a large fine one."""
+    total, start = 0.0, 0
+    for size in spec.table_sizes:
+        total = total + jnp.mean(tables[start : start + size] ** 2)
+        start += size
+    return total
 
 
 def train_density_field(
