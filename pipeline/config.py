@@ -230,6 +230,13 @@ class OpacityFieldConfig(TrainingConfig):
     distortion_weight: float = Field(
         0.01, ge=0, description="mip-NeRF 360's distortion loss (compacts weight along rays)"
     )
+    segment_budget: float | None = Field(
+        None,
+        gt=0,
+        le=1,
+        description="share of a step's voxel segments the grid is evaluated at, the valid ones "
+        "compacted; unset: measured on the training rays before the first step",
+    )
     subrays: int = Field(16, ge=1, description="training sub-rays per pixel, a square number")
     eval_subrays: int = Field(16, ge=1, description="sub-rays per pixel of held-out renders")
     entropy_weight: float = Field(0.1, ge=0, description="weight of the mean binary entropy")

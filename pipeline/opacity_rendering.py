@@ -15,6 +15,7 @@ would lose its samples for good.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import jax
@@ -41,6 +42,7 @@ class OpacitySpecs:
     proposal: DensitySpecs
     intervals: int = 32
     voxels_per_interval: int = 4
+    segment_budget: float = 1.0
 
 
 def proposal_intervals(frozen: dict, specs: OpacitySpecs, origins, dirs, key=None):
@@ -71,10 +73,8 @@ def render_opacity_rays(params: dict, frozen: dict, specs: OpacitySpecs, origins
     traversal = traverse_intervals(
         z_edges, t_edges, specs.field.resolution, specs.voxels_per_interval
     )
-    alpha, feature = voxel_opacity(params, specs.field, traversal.voxel)
-    alpha = jnp.where(traversal.valid, alpha, 0.0)
-    rgb = voxel_colour(
-        params, specs.field, feature, jnp.broadcast_to(dirs[:, None], (*alpha.shape, 3))
+    alpha, rgb, valid, dropped = evaluate_segments(
+        params, specs.field, traversal, dirs, specs.segment_budget
     )
     weights = alpha_weights_from_alphas(alpha)
     background = specs.proposal.render.background
@@ -91,9 +91,48 @@ def render_opacity_rays(params: dict, frozen: dict, specs: OpacitySpecs, origins
         "undecided": jnp.sum(jnp.where((alpha > low) & (alpha < high), weights, 0.0), axis=-1),
         "alpha": alpha,
         "weights": weights,
-        "valid": traversal.valid,
+        "valid": valid,
         "t_edges": traversal.t_edges,
+        "dropped": dropped,
     }
+
+
+def evaluate_segments(params: dict, spec: OpacityFieldSpec, traversal, dirs, budget: float):
+    """The opacity grid at the segments' voxels: alpha [R, K] (0 where not evaluated), rgb
+    [R, K, 3], the mask of evaluated segments [R, K] and the share of valid ones dropped.
+
+    `budget` < 1 evaluates only the valid segments, compacted into `ceil(budget R K)` slots:
+    a ray's intervals leave many segments invalid (zero length, or the voxel of the segment
+    before), and the field is most of a step's cost. Valid segments beyond the budget (the
+    last of the batch's, in ray order) are treated as empty and reported in `dropped`.
+    """
+    valid = traversal.valid
+    if budget >= 1.0:
+        alpha, feature = voxel_opacity(params, spec, traversal.voxel)
+        rgb = voxel_colour(
+            params, spec, feature, jnp.broadcast_to(dirs[:, None], (*alpha.shape, 3))
+        )
+        return jnp.where(valid, alpha, 0.0), rgb, valid, jnp.float32(0.0)
+    rays, count = valid.shape
+    total = rays * count
+    slots = max(1, math.ceil(budget * total))
+    flat = valid.reshape(total)
+    found = jnp.sum(flat)
+    index = jnp.nonzero(flat, size=slots, fill_value=0)[0]
+    taken = jnp.arange(slots) < found
+    alpha, feature = voxel_opacity(params, spec, traversal.voxel.reshape(total, 3)[index])
+    rgb = voxel_colour(params, spec, feature, dirs[index // count])
+    # Scatter-adds: the unused slots point at segment 0 and add nothing to it.
+    alpha = jnp.zeros(total).at[index].add(jnp.where(taken, alpha, 0.0))
+    rgb = jnp.zeros((total, 3)).at[index].add(jnp.where(taken[:, None], rgb, 0.0))
+    kept = jnp.zeros(total, jnp.int32).at[index].add(taken.astype(jnp.int32)) > 0
+    dropped = jnp.maximum(found - slots, 0) / jnp.maximum(found, 1)
+    return (
+        alpha.reshape(rays, count),
+        rgb.reshape(rays, count, 3),
+        kept.reshape(rays, count),
+        dropped.astype(jnp.float32),
+    )
 
 
 def first_opaque_distance(alpha, t_mid, threshold: float = 0.5):

@@ -6,10 +6,18 @@ sample_supersampled_batch; BOG's 16 = 4 x 4), the pixel's colour the mean of the
 mean_k H(alpha_k)` over every voxel the sub-rays composite (entropy_loss.py, `w_ent` its
 warm-up schedule). Zip-NeRF's proposal levels (density_training.py) are frozen: the state
 carries them in `frozen` and no gradient reaches them (opacity_rendering.py says why).
+
+Compaction: a step evaluates the grid at the valid segments only (opacity_rendering.
+evaluate_segments). Behind frozen proposals the share of valid segments is a property of the
+proposal and the scene, not of the training state, so `measured_segment_budget` measures it on
+a few batches of the training rays before the first step and the step gets that many slots
+with a margin (`BUDGET_MARGIN`); the share dropped is reported (`dropped_share`). Rendering
+evaluates every segment (it is exact whatever a chunk holds).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -19,14 +27,21 @@ import jax.numpy as jnp
 from pipeline import field_training
 from pipeline.checkpoints import CheckpointSink
 from pipeline.config import OpacityFieldConfig, ProposalConfig
+from pipeline.contraction import contract
 from pipeline.density_training import build_density_specs
 from pipeline.distortion_loss import distortion_loss
 from pipeline.entropy_loss import entropy_loss, entropy_weight
 from pipeline.field_training import TrainProgress, TrainResult, grid_spec
 from pipeline.opacity_field import OpacityFieldSpec, init_opacity_field
-from pipeline.opacity_rendering import OpacitySpecs, render_opacity_rays
-from pipeline.ray_batches import PixelSet, RayBatch
+from pipeline.opacity_rendering import OpacitySpecs, proposal_intervals, render_opacity_rays
+from pipeline.ray_batches import PixelSet, RayBatch, sample_supersampled_batch
 from pipeline.ray_spacing import t_to_s
+from pipeline.voxel_traversal import traverse_intervals
+
+# The training step's segment slots: the largest valid share of the probe batches, times this
+# (a batch's share varies by about +-2 % around its mean on the sample; capped at every slot).
+BUDGET_MARGIN = 1.2
+PROBE_BATCHES = 8
 
 
 def build_opacity_specs(
@@ -79,10 +94,12 @@ class OpacityModel:
             "entropy": entropy,
             "distortion": distortion,
             "undecided_share": jax.lax.stop_gradient(undecided),
+            "dropped_share": out["dropped"],
         }
 
     def render(self, params, frozen, origins, dirs) -> dict:
-        out = render_opacity_rays(params, frozen, self.specs, origins, dirs)
+        specs = dataclasses.replace(self.specs, segment_budget=1.0)
+        out = render_opacity_rays(params, frozen, specs, origins, dirs)
         return {k: out[k] for k in ("rgb", "depth", "acc", "surface", "undecided")}
 
     def schedule(self, progress) -> dict:
@@ -98,8 +115,37 @@ def opacity_model(
     config: OpacityFieldConfig,
     proposal: ProposalConfig,
     background: tuple[float, float, float] | None,
+    segment_budget: float = 1.0,
 ) -> OpacityModel:
-    return OpacityModel(build_opacity_specs(config, proposal, background), config, config.subrays)
+    specs = build_opacity_specs(config, proposal, background)
+    specs = dataclasses.replace(specs, segment_budget=segment_budget)
+    return OpacityModel(specs, config, config.subrays)
+
+
+def valid_segment_share(frozen: dict, specs: OpacitySpecs, origins, dirs, key):
+    """The share (a scalar array) of valid segments (opacity_rendering's traversal) of rays
+    [R, 3]."""
+    t_edges = proposal_intervals(frozen, specs, origins, dirs, key)
+    z_edges = contract(origins[:, None, :] + t_edges[..., None] * dirs[:, None, :], xp=jnp)
+    traversal = traverse_intervals(
+        z_edges, t_edges, specs.field.resolution, specs.voxels_per_interval
+    )
+    return jnp.mean(traversal.valid)
+
+
+def measured_segment_budget(
+    pixels: PixelSet, config: OpacityFieldConfig, specs: OpacitySpecs, frozen: dict, seed: int
+) -> float:
+    """The training step's share of segment slots: `BUDGET_MARGIN` times the largest valid
+    share of `PROBE_BATCHES` training batches (capped at 1)."""
+    share = jax.jit(valid_segment_share, static_argnums=1)
+    shares = []
+    for probe in range(PROBE_BATCHES):
+        key = jax.random.fold_in(jax.random.PRNGKey(seed), 1_000_003 + probe)
+        batch = sample_supersampled_batch(key, pixels, config.batch_rays, config.subrays)
+        origins, dirs = batch.origins.reshape(-1, 3), batch.dirs.reshape(-1, 3)
+        shares.append(float(share(frozen, specs, origins, dirs, jax.random.fold_in(key, 1))))
+    return min(1.0, BUDGET_MARGIN * max(shares))
 
 
 def train_opacity_field(
@@ -116,18 +162,27 @@ def train_opacity_field(
     mesh=None,
 ) -> TrainResult:
     """Train the grid on `pixels` behind the trained proposal's frozen proposal levels
-    (`proposal_params` is density_training's {"field", "proposals"})."""
-    return field_training.train_field(
-        opacity_model(config, proposal, background),
+    (`proposal_params` is density_training's {"field", "proposals"}); the step's segment
+    budget is `config.segment_budget`, or measured (`measured_segment_budget`)."""
+    frozen = {"proposals": proposal_params["proposals"]}
+    budget = config.segment_budget
+    if budget is None:
+        specs = build_opacity_specs(config, proposal, background)
+        budget = measured_segment_budget(pixels, config, specs, frozen, seed)
+    result = field_training.train_field(
+        opacity_model(config, proposal, background, budget),
         pixels,
         config,
-        frozen={"proposals": proposal_params["proposals"]},
+        frozen=frozen,
         seed=seed,
         progress=progress,
         checkpoints=checkpoints,
         stop_after=stop_after,
         mesh=mesh,
     )
+    # The budget is the training step's; whoever renders the result evaluates every segment.
+    result.specs = dataclasses.replace(result.specs, segment_budget=1.0)
+    return result
 
 
 def render_opacity_image(

@@ -1,6 +1,8 @@
 """Rendering the opacity grid: compositing against a Python loop over the voxels a ray meets,
 opacities constant per voxel, frozen proposals receive no gradient."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -113,3 +115,32 @@ def test_frozen_proposals_get_no_gradient_and_the_grid_does(scene):
     assert all(not np.any(np.asarray(g)) for g in jax.tree_util.tree_leaves(grad_frozen))
     assert np.any(np.asarray(grad_params["grid"]))
     assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree_util.tree_leaves(grad_params))
+
+
+def test_compacted_segments_render_and_differentiate_as_every_segment(scene):
+    specs, params, frozen, origins, dirs = scene
+    t = proposal_intervals(frozen, specs, origins, dirs)
+    z = contract(origins[:, None] + t[..., None] * dirs[:, None], xp=jnp)
+    share = float(traverse_intervals(z, t, specs.field.resolution, 4).valid.mean())
+    assert share < 0.9  # the scene leaves segments to skip
+
+    def render(budget):
+        compact = dataclasses.replace(specs, segment_budget=budget)
+        return render_opacity_rays(params, frozen, compact, origins, dirs)
+
+    def loss(p, budget):
+        compact = dataclasses.replace(specs, segment_budget=budget)
+        out = render_opacity_rays(p, frozen, compact, origins, dirs)
+        return jnp.mean(out["rgb"] ** 2) + jnp.mean(out["alpha"])
+
+    dense, compact = render(1.0), render(share + 0.02)
+    assert float(compact["dropped"]) == 0.0
+    for name in ("rgb", "depth", "acc", "undecided", "weights", "alpha", "valid"):
+        np.testing.assert_allclose(np.asarray(compact[name]), np.asarray(dense[name]), atol=1e-6)
+    grads = [jax.grad(loss)(params, budget) for budget in (1.0, share + 0.02)]
+    for a, b in zip(*(jax.tree_util.tree_leaves(g) for g in grads), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+    # Too few slots: the batch's last valid segments are dropped, and the share says how many.
+    short = render(share / 2)
+    np.testing.assert_allclose(float(short["dropped"]), 0.5, atol=0.01)
+    assert np.asarray(short["valid"]).sum() < np.asarray(dense["valid"]).sum()

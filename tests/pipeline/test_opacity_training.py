@@ -60,6 +60,9 @@ def test_grid_fits_and_its_opacities_become_binary(scene):
     assert psnr(end["rgb"], images[3]) > psnr(start["rgb"], images[3]) + 5.0
     history = result.history
     assert np.mean([h.parts["mse"] for h in history[-3:]]) < 0.3 * history[0].parts["mse"]
+    # The steps evaluated the valid segments only, in a measured budget that dropped none.
+    assert max(h.parts["dropped_share"] for h in history) == 0.0
+    assert result.specs.segment_budget == 1.0
     # Towards binary: before the entropy loss starts, most of the weight is in undecided voxels;
     # 300 steps later well under half as much is (longer runs reach ~2 %: the measurements in
     # docs/architecture.md), and the sphere's pixels are opaque, the background's empty.
