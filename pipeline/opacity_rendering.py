@@ -66,7 +66,9 @@ def render_opacity_rays(params: dict, frozen: dict, specs: OpacitySpecs, origins
 
     Returns rgb [R, 3], depth [R] (expected), acc [R], surface [R] (distance to the first voxel
     with alpha > 1/2, inf if none), undecided [R] (the weight from voxels with alpha in
-    UNDECIDED), and per segment alpha, weights, valid [R, K] and t_edges [R, K+1] for the losses.
+    UNDECIDED), faint [R] (the weight from voxels with alpha at most UNDECIDED's lower end: a
+    fog of faint voxels, which is not binary either), and per segment alpha, weights, valid
+    [R, K] and t_edges [R, K+1] for the losses.
     """
     t_edges = proposal_intervals(frozen, specs, origins, dirs, key)
     z_edges = contract(origins[:, None, :] + t_edges[..., None] * dirs[:, None, :], xp=jnp)
@@ -89,6 +91,7 @@ def render_opacity_rays(params: dict, frozen: dict, specs: OpacitySpecs, origins
         "acc": out.acc,
         "surface": first_opaque_distance(alpha, t_mid),
         "undecided": jnp.sum(jnp.where((alpha > low) & (alpha < high), weights, 0.0), axis=-1),
+        "faint": jnp.sum(jnp.where(alpha <= low, weights, 0.0), axis=-1),
         "alpha": alpha,
         "weights": weights,
         "valid": valid,

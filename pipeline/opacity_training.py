@@ -87,20 +87,22 @@ class OpacityModel:
         s_edges = t_to_s(out["t_edges"], render.near, render.far)
         distortion = jnp.mean(distortion_loss(s_edges, out["weights"]))
         weight = self.schedule(progress)["entropy_weight"]
-        undecided = jnp.sum(out["undecided"]) / jnp.maximum(jnp.sum(out["acc"]), 1e-9)
+        total = jnp.maximum(jnp.sum(out["acc"]), 1e-9)
+        undecided, faint = jnp.sum(out["undecided"]) / total, jnp.sum(out["faint"]) / total
         loss = mse + weight * entropy + self.config.distortion_weight * distortion
         return loss, {
             "mse": mse,
             "entropy": entropy,
             "distortion": distortion,
             "undecided_share": jax.lax.stop_gradient(undecided),
+            "faint_share": jax.lax.stop_gradient(faint),
             "dropped_share": out["dropped"],
         }
 
     def render(self, params, frozen, origins, dirs) -> dict:
         specs = dataclasses.replace(self.specs, segment_budget=1.0)
         out = render_opacity_rays(params, frozen, specs, origins, dirs)
-        return {k: out[k] for k in ("rgb", "depth", "acc", "surface", "undecided")}
+        return {k: out[k] for k in ("rgb", "depth", "acc", "surface", "undecided", "faint")}
 
     def schedule(self, progress) -> dict:
         config = self.config
@@ -188,7 +190,7 @@ def train_opacity_field(
 def render_opacity_image(
     params, proposal_params, specs: OpacitySpecs, config: OpacityFieldConfig, camera, subrays=None
 ) -> dict:
-    """rgb, depth, acc, surface, undecided of one camera as [H, W, ...], each pixel the mean
+    """rgb, depth, acc, surface, undecided, faint of one camera as [H, W, ...], each pixel the mean
     of `subrays` (default `config.eval_subrays`) sub-rays over its footprint."""
     model = OpacityModel(specs, config, config.subrays)
     frozen = {"proposals": proposal_params["proposals"]}

@@ -69,7 +69,7 @@ def test_compositing_matches_a_loop_over_the_voxels(scene):
     all_alpha, all_rgb = np.asarray(all_alpha), np.asarray(all_rgb)
     alphas = []
     for ray in range(origins.shape[0]):
-        colour, transmittance, undecided, surface = np.zeros(3), 1.0, 0.0, np.inf
+        colour, transmittance, undecided, faint, surface = np.zeros(3), 1.0, 0.0, 0.0, np.inf
         edges = np.asarray(traversal.t_edges[ray])
         for k in np.flatnonzero(np.asarray(traversal.valid[ray])):
             alpha, rgb = float(all_alpha[ray, k]), all_rgb[ray, k]
@@ -77,6 +77,8 @@ def test_compositing_matches_a_loop_over_the_voxels(scene):
             colour += transmittance * alpha * rgb
             if UNDECIDED[0] < alpha < UNDECIDED[1]:
                 undecided += transmittance * alpha
+            if alpha <= UNDECIDED[0]:
+                faint += transmittance * alpha
             if alpha > 0.5 and surface == np.inf:
                 surface = 0.5 * (edges[k] + edges[k + 1])
             transmittance *= 1.0 - alpha
@@ -84,6 +86,7 @@ def test_compositing_matches_a_loop_over_the_voxels(scene):
         np.testing.assert_allclose(np.asarray(out["rgb"][ray]), colour, atol=2e-5)
         np.testing.assert_allclose(float(out["acc"][ray]), 1 - transmittance, atol=2e-5)
         np.testing.assert_allclose(float(out["undecided"][ray]), undecided, atol=2e-5)
+        np.testing.assert_allclose(float(out["faint"][ray]), faint, atol=2e-5)
         np.testing.assert_allclose(float(out["surface"][ray]), surface, rtol=1e-5)
     # The scene is a real test: opacities both near 0, near 1 and in between.
     alphas = np.array(alphas)
@@ -135,7 +138,7 @@ def test_compacted_segments_render_and_differentiate_as_every_segment(scene):
 
     dense, compact = render(1.0), render(share + 0.02)
     assert float(compact["dropped"]) == 0.0
-    for name in ("rgb", "depth", "acc", "undecided", "weights", "alpha", "valid"):
+    for name in ("rgb", "depth", "acc", "undecided", "faint", "weights", "alpha", "valid"):
         np.testing.assert_allclose(np.asarray(compact[name]), np.asarray(dense[name]), atol=1e-6)
     grads = [jax.grad(loss)(params, budget) for budget in (1.0, share + 0.02)]
     for a, b in zip(*(jax.tree_util.tree_leaves(g) for g in grads), strict=True):

@@ -83,7 +83,9 @@ def test_bog_runs_every_stage_to_a_textured_scene(job, bog):
     assert all(status[stage] == "ran" for stage in BOG_STAGES), status
     assert result.not_built == () and result.not_produced == ()
     figures = result.figures
-    assert 0.0 <= figures["field"]["undecided_weight_share"] <= 1.0
+    field = figures["field"]
+    assert 0.0 <= field["undecided_weight_share"] <= 1.0 and 0.0 <= field["faint_weight_share"]
+    assert field["undecided_weight_share"] + field["faint_weight_share"] <= 1.0 + 1e-6
     # Each training view's surface: the sphere covers 12.6 % of the pixels.
     grid = figures["grid"]
     assert grid["views"] == figures["field"]["train_views"]

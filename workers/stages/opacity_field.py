@@ -7,7 +7,9 @@ proposal levels, 16 sub-rays per pixel (checkpoints in `field/checkpoints/`). Wr
   field/heldout/*.png  supersampled renders of the held-out views (`eval_subrays` per pixel)
 Figures: steps, resumed_from, train_psnr, heldout_psnr (dB), per-view PSNR, rays_per_s
 (sub-rays), undecided_weight_share (of the held-out renders' composited weight, the share from
-voxels with 0.05 < alpha < 0.95: how binary the opacities are).
+voxels with 0.05 < alpha < 0.95: how binary the opacities are), faint_weight_share (the share from
+voxels with alpha <= 0.05: a fog of faint voxels, not binary either; binary opacities leave both
+near 0).
 """
 
 from __future__ import annotations
@@ -63,15 +65,20 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
         job_key(job_id, f"{FOLDER}/params.npz"), to_bytes(result.params, settings.steps)
     )
     store.put_json(job_key(job_id, f"{FOLDER}/field.json"), describe(dataset, background))
-    weights = {"undecided": 0.0, "acc": 0.0}
+    weights = {"undecided": 0.0, "faint": 0.0, "acc": 0.0}
 
     def render(camera):
         out = render_opacity_image(result.params, proposal, result.specs, settings, camera)
         weights["undecided"] += float(out["undecided"].sum())
+        weights["faint"] += float(out["faint"].sum())
         weights["acc"] += float(out["acc"].sum())
         return out
 
     heldout = render_heldout(store, job_id, FOLDER, dataset, render, progress)
+
+    def share(part):
+        return weights[part] / weights["acc"] if weights["acc"] else None
+
     history = result.history
     return {
         "steps": settings.steps,
@@ -81,7 +88,8 @@ def run(store: ArtifactStore, job_id: str, config: ReconstructionConfig, progres
         "train_psnr": history[-1].psnr if history else None,
         "heldout_psnr": float(np.mean(list(heldout.values()))) if heldout else None,
         "heldout_psnr_per_view": heldout,
-        "undecided_weight_share": weights["undecided"] / weights["acc"] if weights["acc"] else None,
+        "undecided_weight_share": share("undecided"),
+        "faint_weight_share": share("faint"),
         "rays_per_s": float(np.mean([h.rays_per_s for h in history])) if history else None,
         "background": None if background is None else config.data.background,
     }
