@@ -429,6 +429,11 @@ PRESETS: dict[str, dict[str, Any]] = {
             "steps": 300,
             "batch_rays": 512,
             "warmup_steps": 20,
+            # Zip-NeRF's regularisers were measured at preview only. In a 120-step proposal on
+            # the test sphere, with them, the BOG job's fused sphere came out at radius 0.22
+            # instead of 0.5 (tests/workers/test_bog_job.py): tiny keeps them off.
+            "distortion_weight": 0.0,
+            "grid_decay": 0.0,
             "grid": {"levels": 4, "log2_table_size": 14, "features": 4, "max_resolution": 128},
             "proposal_grid": {"levels": 4, "log2_table_size": 12, "max_resolution": 64},
             "proposal_samples": (24,),

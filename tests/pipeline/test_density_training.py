@@ -53,17 +53,18 @@ def test_grid_decay_is_the_sum_of_each_levels_mean_square():
 
 def test_the_regularisers_enter_the_loss_with_their_weights():
     images, cameras = sphere_scene(count=2, size=16)
-    base = preset("tiny").proposal.model_copy(update={"far": 6.0})
+    config = preset("tiny").proposal.model_copy(
+        update={"far": 6.0, "distortion_weight": 0.5, "grid_decay": 2.0}
+    )
     batch = sample_batch(jax.random.PRNGKey(1), pixel_set(images, cameras), 64)
-    params = init_density_params(jax.random.PRNGKey(0), build_density_specs(base, WHITE))
-
-    def loss(**weights):
-        config = base.model_copy(update=weights)
-        model = DensityModel(build_density_specs(config, WHITE), config)
-        return model.loss(params, None, batch, jax.random.PRNGKey(2), 0.5)
-
-    plain, parts = loss(distortion_weight=0.0, grid_decay=0.0)
+    model = DensityModel(build_density_specs(config, WHITE), config)
+    params = init_density_params(jax.random.PRNGKey(0), model.specs)
+    loss, parts = jax.jit(model.loss)(params, None, batch, jax.random.PRNGKey(2), 0.5)
     assert parts["distortion"] > 0 and parts["grid_decay"] > 0
-    weighted, _ = loss(distortion_weight=0.5, grid_decay=2.0)
-    expected = plain + 0.5 * parts["distortion"] + 2.0 * parts["grid_decay"]
-    np.testing.assert_allclose(float(weighted), float(expected), rtol=1e-5)
+    expected = (
+        parts["mse"]
+        + config.interlevel_weight * parts["interlevel"]
+        + 0.5 * parts["distortion"]
+        + 2.0 * parts["grid_decay"]
+    )
+    np.testing.assert_allclose(float(loss), float(expected), rtol=1e-5)
