@@ -61,6 +61,14 @@ def proposal_intervals(frozen: dict, specs: OpacitySpecs, origins, dirs, key=Non
     return jax.lax.stop_gradient(s_to_t(s_edges, render.near, render.far))
 
 
+def ray_traversal(frozen: dict, specs: OpacitySpecs, origins, dirs, key=None):
+    """The voxel segments (voxel_traversal.Traversal) of rays [R, 3] inside the frozen
+    proposal levels' intervals."""
+    t_edges = proposal_intervals(frozen, specs, origins, dirs, key)
+    z_edges = contract(origins[:, None, :] + t_edges[..., None] * dirs[:, None, :], xp=jnp)
+    return traverse_intervals(z_edges, t_edges, specs.field.resolution, specs.voxels_per_interval)
+
+
 def render_opacity_rays(params: dict, frozen: dict, specs: OpacitySpecs, origins, dirs, key=None):
     """Render rays through the grid `params` with the frozen proposal levels `frozen`.
 
@@ -70,11 +78,7 @@ def render_opacity_rays(params: dict, frozen: dict, specs: OpacitySpecs, origins
     fog of faint voxels, which is not binary either), and per segment alpha, weights, valid
     [R, K] and t_edges [R, K+1] for the losses.
     """
-    t_edges = proposal_intervals(frozen, specs, origins, dirs, key)
-    z_edges = contract(origins[:, None, :] + t_edges[..., None] * dirs[:, None, :], xp=jnp)
-    traversal = traverse_intervals(
-        z_edges, t_edges, specs.field.resolution, specs.voxels_per_interval
-    )
+    traversal = ray_traversal(frozen, specs, origins, dirs, key)
     alpha, rgb, valid, dropped = evaluate_segments(
         params, specs.field, traversal, dirs, specs.segment_budget
     )

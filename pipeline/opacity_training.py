@@ -27,16 +27,14 @@ import jax.numpy as jnp
 from pipeline import field_training
 from pipeline.checkpoints import CheckpointSink
 from pipeline.config import OpacityFieldConfig, ProposalConfig
-from pipeline.contraction import contract
 from pipeline.density_training import build_density_specs
 from pipeline.distortion_loss import distortion_loss
 from pipeline.entropy_loss import entropy_loss, entropy_weight
 from pipeline.field_training import TrainProgress, TrainResult, grid_spec
 from pipeline.opacity_field import OpacityFieldSpec, init_opacity_field
-from pipeline.opacity_rendering import OpacitySpecs, proposal_intervals, render_opacity_rays
+from pipeline.opacity_rendering import OpacitySpecs, ray_traversal, render_opacity_rays
 from pipeline.ray_batches import PixelSet, RayBatch, sample_supersampled_batch
 from pipeline.ray_spacing import t_to_s
-from pipeline.voxel_traversal import traverse_intervals
 
 # The training step's segment slots: the largest valid share of the probe batches, times this
 # (a batch's share varies by about +-2 % around its mean on the sample; capped at every slot).
@@ -125,14 +123,9 @@ def opacity_model(
 
 
 def valid_segment_share(frozen: dict, specs: OpacitySpecs, origins, dirs, key):
-    """The share (a scalar array) of valid segments (opacity_rendering's traversal) of rays
-    [R, 3]."""
-    t_edges = proposal_intervals(frozen, specs, origins, dirs, key)
-    z_edges = contract(origins[:, None, :] + t_edges[..., None] * dirs[:, None, :], xp=jnp)
-    traversal = traverse_intervals(
-        z_edges, t_edges, specs.field.resolution, specs.voxels_per_interval
-    )
-    return jnp.mean(traversal.valid)
+    """The share (a scalar array) of valid segments of rays [R, 3] (opacity_rendering.
+    ray_traversal)."""
+    return jnp.mean(ray_traversal(frozen, specs, origins, dirs, key).valid)
 
 
 def measured_segment_budget(
