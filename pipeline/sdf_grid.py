@@ -32,7 +32,7 @@ class FieldSdf:
     def __call__(self, points: np.ndarray) -> np.ndarray:
         points = np.asarray(points, np.float32).reshape(-1, 3)
         out = np.empty(len(points), np.float32)
-        chunk = min(self.chunk, _bucket(len(points)))
+        chunk = min(self.chunk, shape_bucket(len(points)))
         for begin in range(0, len(points), chunk):
             piece = points[begin : begin + chunk]
             padded = np.zeros((chunk, 3), np.float32)
@@ -43,6 +43,6 @@ class FieldSdf:
         return out
 
 
-def _bucket(n: int) -> int:
+def shape_bucket(n: int) -> int:
     """The next power of two >= n (>= 256): few distinct shapes, few compilations."""
     return max(256, 1 << max(0, int(n - 1).bit_length()))

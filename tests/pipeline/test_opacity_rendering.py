@@ -18,6 +18,7 @@ from pipeline.opacity_field import (
     voxel_length,
     voxel_opacity,
 )
+from pipeline.opacity_grid import GridOpacity
 from pipeline.opacity_rendering import (
     UNDECIDED,
     OpacitySpecs,
@@ -182,3 +183,12 @@ def test_a_voxels_alpha_is_its_density_over_its_length(scene):
     doubled = dataclasses.replace(specs.field, gain=2.0)
     again, _ = voxel_opacity(params, doubled, voxel)
     np.testing.assert_allclose(1 - np.asarray(again), (1 - np.asarray(alpha)) ** 2, rtol=1e-5)
+
+
+def test_the_grid_as_a_function_of_voxels_is_voxel_opacity_in_chunks(scene):
+    specs, params, _, _, _ = scene
+    voxels = np.random.default_rng(2).integers(0, specs.field.resolution, (1000, 3))
+    alpha = GridOpacity(params, specs.field, chunk=256)(voxels)  # 3 full chunks and a padded one
+    expected, _ = voxel_opacity(params, specs.field, jnp.asarray(voxels))
+    assert alpha.shape == (1000,) and alpha.dtype == np.float32
+    np.testing.assert_allclose(alpha, np.asarray(expected), rtol=1e-5, atol=1e-7)

@@ -103,3 +103,101 @@ def test_a_folder_that_is_not_a_job_is_refused(tmp_path, truth, capsys):
     job = write_job(tmp_path / "job", *scene()[:2], TRANSFORM)
     assert main(["geometry", str(job), "--truth", str(tmp_path)]) == 2
     assert "`kiln sample`" in " ".join(capsys.readouterr().err.split())
+
+
+def write_field(folder, method: str, transform, density_bias: float = 0.0):
+    """A job folder with a trained field as the field stage writes it: BakedSDF's starting
+    field (f < 0 inside the ball of radius `field.init_radius` = 0.5), or a BOG grid whose
+    density's output is shifted by `density_bias` (everywhere opaque or clear)."""
+    import jax
+
+    from pipeline.checkpoints import to_bytes
+    from pipeline.config import resolve
+    from pipeline.density_training import build_density_specs, init_density_params
+    from pipeline.opacity_field import init_opacity_field
+    from pipeline.opacity_training import build_opacity_specs
+    from pipeline.sdf_training import build_specs, init_params
+
+    config = resolve("tiny", method=method)
+    background = (1.0, 1.0, 1.0)  # a masked scene: the plain starting ball
+    files = {
+        "field/field.json": {"transform": transform.to_dict(), "background": list(background)},
+        "report/config.json": config.model_dump(mode="json"),
+        "poses/poses.json": {"source": "transforms.json"},
+    }
+    if method == "bakedsdf":
+        params = init_params(jax.random.PRNGKey(0), build_specs(config.field, background))
+    else:
+        specs = build_opacity_specs(config.opacity_field, config.proposal, background)
+        params = init_opacity_field(jax.random.PRNGKey(0), specs.field)
+        params["density"][-1]["b"] = params["density"][-1]["b"].at[0].add(density_bias)
+        proposal = init_density_params(
+            jax.random.PRNGKey(1), build_density_specs(config.proposal, background)
+        )
+        files["proposal/field.json"] = files["field/field.json"]
+        (folder / "proposal").mkdir(parents=True)
+        (folder / "proposal" / "params.npz").write_bytes(to_bytes(proposal, 0))
+    for name, content in files.items():
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        (folder / name).write_text(json.dumps(content))
+    (folder / "field" / "params.npz").write_bytes(to_bytes(params, 0))
+    return folder, config
+
+
+def field_scores(capsys, job, truth, *extra) -> dict:
+    assert (
+        main(["geometry", str(job), "--truth", str(truth), "--stage", "field", "--json", *extra])
+        == 0
+    )
+    return json.loads(capsys.readouterr().out)
+
+
+def test_the_field_stage_scores_the_sdf_inside_its_zero_set(tmp_path, truth, capsys):
+    """The rod (world (2, 2, 0.1 .. 1.6)) lies inside the starting ball when the scene is
+    centred on it, and 0.4 outside it when centred on the box."""
+    on_rod = SceneTransform(np.array([2.0, 2.0, 0.85]), np.eye(3), 0.25)
+    job, config = write_field(tmp_path / "jobs" / "on", "bakedsdf", on_rod)
+    figures = field_scores(capsys, job, truth)
+    assert figures["stage"] == "field" and figures["surface"] == "f < 0 at the voxel centre"
+    assert figures["voxel_resolution"] == config.mesh.resolution
+    assert figures["voxel"] == pytest.approx(4.0 / config.mesh.resolution / 0.25)
+    assert figures["thin_recall_2_voxels"] == 1.0
+    off_rod = SceneTransform(np.array([-1.0, 0.0, 0.5]), np.eye(3), 0.25)
+    job, _ = write_field(tmp_path / "jobs" / "off", "bakedsdf", off_rod)
+    assert (
+        field_scores(capsys, job, truth, "--voxel-resolution", "64")["thin_recall_2_voxels"] == 0.0
+    )
+
+
+@pytest.mark.parametrize("bias, recall", [(30.0, 1.0), (-30.0, 0.0)])
+def test_the_field_stage_scores_a_bog_grid_on_its_own_resolution(
+    tmp_path, truth, capsys, bias, recall
+):
+    job, config = write_field(tmp_path / "jobs" / "job", "bog", TRANSFORM, density_bias=bias)
+    figures = field_scores(capsys, job, truth)
+    assert figures["surface"] == "opacity > 1/2"
+    assert figures["voxel_resolution"] == config.opacity_field.resolution
+    assert figures["thin_recall_2_voxels"] == recall
+    other = str(config.opacity_field.resolution * 2)
+    assert (
+        main(
+            [
+                "geometry",
+                str(job),
+                "--truth",
+                str(truth),
+                "--stage",
+                "field",
+                "--voxel-resolution",
+                other,
+            ]
+        )
+        == 2
+    )
+    assert "a BOG field is its grid" in capsys.readouterr().err
+
+
+def test_the_field_stage_needs_a_trained_field(tmp_path, truth, capsys):
+    job = write_job(tmp_path / "job", *scene()[:2], TRANSFORM)
+    assert main(["geometry", str(job), "--truth", str(truth), "--stage", "field"]) == 2
+    assert "has no trained field" in capsys.readouterr().err
