@@ -26,7 +26,6 @@ from pipeline.contraction import contract
 from pipeline.errors import InputError
 from pipeline.geometry_metrics import read_sample_truth, score_geometry
 from pipeline.mesh_distance import sample_surface
-from pipeline.occupancy_recall import occupancy_recall
 from pipeline.pose_alignment import matched_pose_errors, read_reference_cameras
 from pipeline.scene_normalization import SceneTransform
 from services.cli.console import key_value_table, out_console
@@ -98,6 +97,8 @@ def score_mesh(args: argparse.Namespace) -> dict:
 
 def score_field(args: argparse.Namespace) -> dict:
     """Thin recall of the job's trained field: its occupied voxels, before meshing."""
+    from pipeline.occupancy_recall import occupancy_recall  # JAX (the grid's voxel size)
+
     transform, config = read_job_field(args.job)
     truth = read_sample_truth(args.truth)
     if not len(truth.thin_faces):
