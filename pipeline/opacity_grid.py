@@ -13,7 +13,7 @@ import jax
 import numpy as np
 
 from pipeline.opacity_field import OpacityFieldSpec, voxel_opacity
-from pipeline.sdf_grid import shape_bucket
+from pipeline.sdf_grid import map_in_chunks
 
 
 @partial(jax.jit, static_argnums=1)
@@ -31,12 +31,4 @@ class GridOpacity:
 
     def __call__(self, voxels: np.ndarray) -> np.ndarray:
         voxels = np.asarray(voxels, np.int32).reshape(-1, 3)
-        out = np.empty(len(voxels), np.float32)
-        chunk = min(self.chunk, shape_bucket(len(voxels)))
-        for begin in range(0, len(voxels), chunk):
-            piece = voxels[begin : begin + chunk]
-            padded = np.zeros((chunk, 3), np.int32)
-            padded[: len(piece)] = piece
-            alpha = np.asarray(_alpha(self.params, self.spec, padded))
-            out[begin : begin + len(piece)] = alpha[: len(piece)]
-        return out
+        return map_in_chunks(partial(_alpha, self.params, self.spec), voxels, self.chunk)

@@ -31,16 +31,20 @@ class FieldSdf:
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         points = np.asarray(points, np.float32).reshape(-1, 3)
-        out = np.empty(len(points), np.float32)
-        chunk = min(self.chunk, shape_bucket(len(points)))
-        for begin in range(0, len(points), chunk):
-            piece = points[begin : begin + chunk]
-            padded = np.zeros((chunk, 3), np.float32)
-            padded[: len(piece)] = piece
-            out[begin : begin + len(piece)] = np.asarray(_sdf(self.params, self.spec, padded))[
-                : len(piece)
-            ]
-        return out
+        return map_in_chunks(partial(_sdf, self.params, self.spec), points, self.chunk)
+
+
+def map_in_chunks(fn, inputs: np.ndarray, chunk: int) -> np.ndarray:
+    """fn (a jitted [c, 3] -> [c]) over inputs [n, 3] in zero-padded chunks of one size (at
+    most `chunk`, a shape_bucket), as float32 [n]."""
+    out = np.empty(len(inputs), np.float32)
+    chunk = min(chunk, shape_bucket(len(inputs)))
+    for begin in range(0, len(inputs), chunk):
+        piece = inputs[begin : begin + chunk]
+        padded = np.zeros((chunk, 3), inputs.dtype)
+        padded[: len(piece)] = piece
+        out[begin : begin + len(piece)] = np.asarray(fn(padded))[: len(piece)]
+    return out
 
 
 def shape_bucket(n: int) -> int:
