@@ -33,6 +33,7 @@ from pipeline.mesh_distance import point_to_mesh, sample_surface
 
 BOX_PAD = 0.02  # of the box's size per side: surfaces on the box's faces (the ground) count
 FLOATER_DISTANCE = 0.05  # of the diagonal: a face this far from any true surface is a floater
+THIN_POINTS = 50_000  # points drawn on the true thin faces for a thin recall
 
 
 @dataclass(frozen=True)
@@ -98,20 +99,26 @@ def chamfer(
     }
 
 
+def thin_points(truth: TrueSurface, count: int = THIN_POINTS, seed: int = 0) -> np.ndarray:
+    """`count` points [count, 3] drawn uniformly by area on the true thin faces: the points
+    every thin recall (of a mesh here, of a field's voxels in occupancy_recall) scores."""
+    if not len(truth.thin_faces):
+        raise ValueError("the true surface has no thin faces to recall")
+    return sample_surface(truth.vertices, truth.faces[truth.thin_faces], count, seed)
+
+
 def thin_recall(
     vertices: np.ndarray,
     faces: np.ndarray,
     truth: TrueSurface,
     tolerance: float,
-    points: int,
+    points: int = THIN_POINTS,
     seed: int = 0,
 ) -> float:
     """The share of `points` samples on the true thin faces within `tolerance` (scene units)
     of the reconstruction's faces in the box. (The far background's faces are huge, which
     would make every exact distance query visit most of them.)"""
-    if not len(truth.thin_faces):
-        raise ValueError("the true surface has no thin faces to recall")
-    on_thin = sample_surface(truth.vertices, truth.faces[truth.thin_faces], points, seed)
+    on_thin = thin_points(truth, points, seed)
     scored = faces[faces_in_box(vertices, faces, truth.box)]
     distance = point_to_mesh(on_thin, vertices, scored, upper_bound=2 * tolerance)
     return float(np.mean(distance <= tolerance))
@@ -143,7 +150,7 @@ def score_geometry(
     truth: TrueSurface,
     voxel: float,
     points: int = 200_000,
-    thin_points: int = 50_000,
+    thin_count: int = THIN_POINTS,
     seed: int = 0,
 ) -> dict:
     """Every figure above for one reconstruction; thin recall within 2 voxels of `voxel`
@@ -152,7 +159,7 @@ def score_geometry(
     figures = {"faces": int(len(faces)), "diagonal": truth.diagonal, "voxel": float(voxel)}
     figures |= chamfer(vertices, faces, truth, points, seed)
     figures["thin_recall_2_voxels"] = thin_recall(
-        vertices, faces, truth, 2 * voxel, thin_points, seed
+        vertices, faces, truth, 2 * voxel, thin_count, seed
     )
     figures |= floaters(vertices, faces, truth, points, seed)
     return figures

@@ -24,14 +24,12 @@ import numpy as np
 from pipeline.config import ReconstructionConfig
 from pipeline.contraction import contract
 from pipeline.errors import InputError
-from pipeline.geometry_metrics import read_sample_truth, score_geometry
-from pipeline.mesh_distance import sample_surface
+from pipeline.geometry_metrics import THIN_POINTS, read_sample_truth, score_geometry, thin_points
 from pipeline.pose_alignment import matched_pose_errors, read_reference_cameras
 from pipeline.scene_normalization import SceneTransform
 from services.cli.console import key_value_table, out_console
 
 STAGES = ("mesh", "simplify", "field")
-THIN_POINTS = 50_000  # as geometry_metrics.score_geometry's
 
 
 def add_parser(subparsers) -> None:
@@ -103,7 +101,7 @@ def score_field(args: argparse.Namespace) -> dict:
     truth = read_sample_truth(args.truth)
     if not len(truth.thin_faces):
         raise InputError(f"{args.truth} has no thin faces to recall")
-    on_thin = sample_surface(truth.vertices, truth.faces[truth.thin_faces], THIN_POINTS, seed=0)
+    on_thin = thin_points(truth)
     aligned = align_to_truth(args.job, args.truth)
     if aligned is not None:  # truth frame -> the job's COLMAP frame
         on_thin = (on_thin - aligned.translation) @ aligned.rotation / aligned.scale
