@@ -505,9 +505,15 @@ PRESETS: dict[str, dict[str, Any]] = {
             "final_samples": 32,
             "blur_radii": (0.03,),
         },
+        # 1024 pixels x 4 sub-rays a step, not the paper's 16: at this budget (2000 steps,
+        # 0.28 of the sample's pixels seen at 256 a step) supervision is worth more than
+        # anti-aliasing. On the true-pose sample, against 256 x 16 (the same sub-rays a step):
+        # 22.86 against 22.23 dB held out, thin recall 0.258 against 0.180 (BakedSDF: 0.226).
+        # See docs/architecture.md, "Scoring geometry".
         "opacity_field": {
             "steps": 2000,
-            "batch_rays": 256,
+            "batch_rays": 1024,
+            "subrays": 4,
             "warmup_steps": 100,
             "resolution": 512,
             "eval_subrays": 4,
