@@ -478,10 +478,13 @@ PRESETS: dict[str, dict[str, Any]] = {
         "ingest": {"max_image_size": 800},
         "poses": {"max_num_features": 4096},
         "data": {"downscale": 2.0},
-        # 3000 steps of 512 rays, 24 final samples: the demo's field in ~8 min on 2 CPU cores
-        # (issue 10's 15-minute demo). Twice the updates of 1500 steps of 1024 rays in the same
-        # time, +0.8 dB held out on the sample; the per-step eikonal and SfM points halve with
-        # the batch. See docs/architecture.md, "Preview's field".
+        # 3000 steps of 512 rays: the demo's field in ~8-10 min on 2 CPU cores (issue 10's
+        # 15-minute demo). Twice the updates of 1500 steps of 1024 rays in the same time, +0.8
+        # dB held out on the sample; the per-step eikonal and SfM points halve with the batch.
+        # A final beta of 0.006 (paper 0.001), eikonal weight 0.03 (paper 0.1) and 32 final
+        # samples: at 3000 steps the paper's sharp, metric field is not reached and pulling
+        # towards it only slows the fit; on lego 25.69 against 23.96 dB held out. See
+        # docs/architecture.md, "Preview's field".
         "field": {
             "steps": 3000,
             "batch_rays": 512,
@@ -492,8 +495,9 @@ PRESETS: dict[str, dict[str, Any]] = {
             "grid": {"levels": 8, "log2_table_size": 17, "features": 4, "max_resolution": 512},
             "proposal_grid": {"levels": 6, "log2_table_size": 15, "max_resolution": 128},
             "proposal_samples": (64,),
-            "final_samples": 24,
-            "beta_1": (0.01, 0.003),
+            "final_samples": 32,
+            "beta_1": (0.01, 0.006),
+            "eikonal_weight": 0.03,
         },
         "proposal": {
             "steps": 2000,
