@@ -478,13 +478,14 @@ PRESETS: dict[str, dict[str, Any]] = {
         "ingest": {"max_image_size": 800},
         "poses": {"max_num_features": 4096},
         "data": {"downscale": 2.0},
-        # 3000 steps of 512 rays: the demo's field in ~8-10 min on 2 CPU cores (issue 10's
-        # 15-minute demo). Twice the updates of 1500 steps of 1024 rays in the same time, +0.8
-        # dB held out on the sample; the per-step eikonal and SfM points halve with the batch.
-        # A final beta of 0.006 (paper 0.001), eikonal weight 0.03 (paper 0.1) and 32 final
-        # samples: at 3000 steps the paper's sharp, metric field is not reached and pulling
-        # towards it only slows the fit; on lego 25.69 against 23.96 dB held out. See
-        # docs/architecture.md, "Preview's field".
+        # 3000 steps of 512 rays: the demo's field in ~8 min on 2 CPU cores with 24 final
+        # samples (issue 10's 15-minute demo; not re-timed at 32). Twice the updates of 1500
+        # steps of 1024 rays in the same time, +0.8 dB held out on the sample; the per-step
+        # eikonal and SfM points halve with the batch. A final beta of 0.006 (paper 0.001),
+        # eikonal weight 0.03 (paper 0.1) and 32 final samples: at 3000 steps the paper's
+        # sharp, metric field is not reached and pulling towards it only slows the fit; on
+        # lego 25.69 against 23.96 dB held out. See docs/architecture.md, "Preview's field"
+        # and "Preview's beta and eikonal weight".
         "field": {
             "steps": 3000,
             "batch_rays": 512,
